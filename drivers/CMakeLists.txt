@@ -1,0 +1,1 @@
+# surfgrind::drivers — the cell link (Modbus, CAN, loopback fakes). Filled by the cell-link issue.

@@ -1,0 +1,22 @@
+# surfgrind::sim_core — the simulation library. It knows nothing of networks, buses or protobuf.
+add_library(surfgrind_sim_core STATIC
+  src/error.cc
+  src/geometry/patch.cc
+  src/geometry/nurbs.cc
+  src/geometry/step_import.cc
+  src/mesh/mesh_io.cc
+  src/surfel/sampling.cc
+  src/surfel/stock_caster.cc
+  src/surfel/workpiece_model.cc
+  src/surfel/surfel_state.cc
+  src/assess/assessment.cc
+  src/io/atomic_file.cc
+  src/io/error_colors.cc
+  src/io/error_map.cc
+  src/io/ply_writer.cc
+)
+add_library(surfgrind::sim_core ALIAS surfgrind_sim_core)
+target_include_directories(surfgrind_sim_core PUBLIC include PRIVATE src)
+target_link_libraries(surfgrind_sim_core
+  PUBLIC Eigen3::Eigen
+  PRIVATE surfgrind::occt embree TBB::tbb PNG::PNG spdlog::spdlog Threads::Threads surfgrind_warnings)

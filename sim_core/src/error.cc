@@ -1,0 +1,26 @@
+#include "surfgrind/sim/error.h"
+
+namespace surfgrind {
+
+const char* ErrorCodeName(ErrorCode code) {
+  switch (code) {
+    case ErrorCode::kInvalidArgument: return "INVALID_ARGUMENT";
+    case ErrorCode::kNotFound: return "NOT_FOUND";
+    case ErrorCode::kResourceExhausted: return "RESOURCE_EXHAUSTED";
+    case ErrorCode::kFailedPrecondition: return "FAILED_PRECONDITION";
+    case ErrorCode::kInternal: return "INTERNAL";
+  }
+  return "UNKNOWN";
+}
+
+Error::Error(ErrorCode code, std::string where, std::string reason)
+    : std::runtime_error(where.empty() ? reason : where + ": " + reason),
+      code_(code),
+      where_(std::move(where)),
+      reason_(std::move(reason)) {}
+
+void ThrowInvalid(std::string where, std::string reason) {
+  throw Error(ErrorCode::kInvalidArgument, std::move(where), std::move(reason));
+}
+
+}  // namespace surfgrind

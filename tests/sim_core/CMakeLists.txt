@@ -1,0 +1,8 @@
+set(SIM_TEST_LIBS surfgrind::sim_core surfgrind::occt embree TBB::tbb PNG::PNG)
+surfgrind_add_test(nurbs_test SOURCES nurbs_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(mesh_io_test SOURCES mesh_io_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(step_import_test SOURCES step_import_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(workpiece_model_test SOURCES workpiece_model_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(assessment_test SOURCES assessment_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(ply_writer_test SOURCES ply_writer_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(error_map_test SOURCES error_map_test.cc LIBS ${SIM_TEST_LIBS})
