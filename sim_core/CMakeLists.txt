@@ -20,3 +20,5 @@ target_include_directories(surfgrind_sim_core PUBLIC include PRIVATE src)
 target_link_libraries(surfgrind_sim_core
   PUBLIC Eigen3::Eigen
   PRIVATE surfgrind::occt embree TBB::tbb PNG::PNG spdlog::spdlog Threads::Threads surfgrind_warnings)
+# omp simd pragmas vectorise the O(n) reductions without the OpenMP runtime.
+target_compile_options(surfgrind_sim_core PRIVATE -fopenmp-simd)

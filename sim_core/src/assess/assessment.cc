@@ -1,1 +1,156 @@
-// STUB
+#include "surfgrind/sim/assess/assessment.h"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_reduce.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+namespace surfgrind::sim {
+namespace {
+
+// Partial sums of one block. Per-element work is branch-free float arithmetic so that it
+// vectorises (omp simd: -fopenmp-simd, no OpenMP runtime); blocks are short enough that float
+// partial sums lose nothing that matters (they are added up in double).
+struct Partial {
+  double sum = 0, sum_sq = 0;
+  float min = std::numeric_limits<float>::infinity();
+  float max = -std::numeric_limits<float>::infinity();
+  uint64_t count[4] = {0, 0, 0, 0};
+  double area[4] = {0, 0, 0, 0};
+
+  void Merge(const Partial& o) {
+    sum += o.sum;
+    sum_sq += o.sum_sq;
+    min = std::min(min, o.min);
+    max = std::max(max, o.max);
+    for (int c = 0; c < 4; ++c) {
+      count[c] += o.count[c];
+      area[c] += o.area[c];
+    }
+  }
+};
+
+constexpr size_t kBlock = 2048;
+
+// The clones let one binary use AVX2 where the CPU has it (chosen at load time by the loader).
+__attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const float* __restrict d,
+                                                                       const float* __restrict a,
+                                                                       size_t n, float lo, float hi,
+                                                                       Partial& out) {
+  float s = 0, s2 = 0, mn = INFINITY, mx = -INFINITY;
+  float a_under = 0, a_gouge = 0, a_nan = 0, a_all = 0;
+  int c_under = 0, c_gouge = 0, c_nan = 0;
+#pragma omp simd reduction(+ : s, s2, a_under, a_gouge, a_nan, a_all, c_under, c_gouge, c_nan) \
+    reduction(min : mn) reduction(max : mx)
+  for (size_t k = 0; k < n; ++k) {
+    const float x = d[k];
+    const bool valid = x == x;
+    const float v = valid ? x : 0.0f;
+    const int under = x > hi;  // false for NaN
+    const int gouge = x < lo;  // false for NaN
+    s += v;
+    s2 += v * v;
+    mn = std::min(mn, valid ? x : INFINITY);
+    mx = std::max(mx, valid ? x : -INFINITY);
+    a_under += under ? a[k] : 0.0f;
+    a_gouge += gouge ? a[k] : 0.0f;
+    a_nan += valid ? 0.0f : a[k];
+    a_all += a[k];
+    c_under += under;
+    c_gouge += gouge;
+    c_nan += !valid;
+  }
+  out.sum += s;
+  out.sum_sq += s2;
+  out.min = std::min(out.min, mn);
+  out.max = std::max(out.max, mx);
+  const uint64_t ok = n - c_under - c_gouge - c_nan;
+  out.count[static_cast<int>(ErrorClass::kOk)] += ok;
+  out.count[static_cast<int>(ErrorClass::kUndercut)] += c_under;
+  out.count[static_cast<int>(ErrorClass::kGouge)] += c_gouge;
+  out.count[static_cast<int>(ErrorClass::kNoStock)] += c_nan;
+  out.area[static_cast<int>(ErrorClass::kOk)] += a_all - a_under - a_gouge - a_nan;
+  out.area[static_cast<int>(ErrorClass::kUndercut)] += a_under;
+  out.area[static_cast<int>(ErrorClass::kGouge)] += a_gouge;
+  out.area[static_cast<int>(ErrorClass::kNoStock)] += a_nan;
+}
+
+}  // namespace
+
+double Assessment::area_share(ErrorClass c) const {
+  const double total = total_area_mm2();
+  return total > 0 ? area_mm2[static_cast<int>(c)] / total : 0.0;
+}
+
+Assessment Assess(std::span<const float> d_mm, std::span<const float> area_mm2,
+                  const ToleranceBand& band) {
+  const size_t n = std::min(d_mm.size(), area_mm2.size());
+  const float lo = static_cast<float>(band.lower_mm), hi = static_cast<float>(band.upper_mm);
+  // Fixed block boundaries and a deterministic reduction: the same input gives the same sums.
+  const Partial total = tbb::parallel_deterministic_reduce(
+      tbb::blocked_range<size_t>(0, (n + kBlock - 1) / kBlock, 64), Partial{},
+      [&](const tbb::blocked_range<size_t>& r, Partial acc) {
+        for (size_t b = r.begin(); b < r.end(); ++b) {
+          const size_t begin = b * kBlock, len = std::min(kBlock, n - begin);
+          AccumulateBlock(d_mm.data() + begin, area_mm2.data() + begin, len, lo, hi, acc);
+        }
+        return acc;
+      },
+      [](Partial x, const Partial& y) {
+        x.Merge(y);
+        return x;
+      });
+  Assessment out;
+  for (int c = 0; c < 4; ++c) {
+    out.count[c] = total.count[c];
+    out.area_mm2[c] = total.area[c];
+  }
+  const uint64_t valid = out.with_stock();
+  if (valid > 0) {
+    out.min_mm = total.min;
+    out.max_mm = total.max;
+    out.mean_mm = total.sum / valid;
+    out.rms_mm = std::sqrt(total.sum_sq / valid);
+  } else {
+    out.min_mm = out.max_mm = out.mean_mm = out.rms_mm = std::numeric_limits<double>::quiet_NaN();
+  }
+  return out;
+}
+
+ErrorHistogram Histogram(std::span<const float> d_mm, double min_mm, double max_mm, int bins) {
+  ErrorHistogram h;
+  bins = std::max(1, bins);
+  h.min_mm = min_mm;
+  h.max_mm = max_mm;
+  h.counts.assign(bins, 0);
+  const double width = max_mm > min_mm ? (max_mm - min_mm) / bins : 0.0;
+  h.bin_width_mm = width;
+  if (!(std::isfinite(min_mm) && std::isfinite(max_mm))) return h;
+  const double inv = width > 0 ? 1.0 / width : 0.0;
+  using Counts = std::vector<uint64_t>;
+  h.counts = tbb::parallel_deterministic_reduce(
+      tbb::blocked_range<size_t>(0, d_mm.size(), 1 << 16), Counts(bins, 0),
+      [&](const tbb::blocked_range<size_t>& r, Counts acc) {
+        // Four interleaved sub-histograms break the store-to-load chain on equal bins.
+        std::vector<uint32_t> sub(4 * static_cast<size_t>(bins), 0);
+        for (size_t k = r.begin(); k < r.end(); ++k) {
+          const float x = d_mm[k];
+          if (!(x == x)) continue;
+          const int b = std::clamp(static_cast<int>((x - min_mm) * inv), 0, bins - 1);
+          ++sub[(k & 3) * bins + b];
+        }
+        for (int b = 0; b < bins; ++b) {
+          acc[b] += uint64_t{sub[b]} + sub[bins + b] + sub[2 * bins + b] + sub[3 * bins + b];
+        }
+        return acc;
+      },
+      [](Counts x, const Counts& y) {
+        for (size_t b = 0; b < x.size(); ++b) x[b] += y[b];
+        return x;
+      });
+  return h;
+}
+
+}  // namespace surfgrind::sim

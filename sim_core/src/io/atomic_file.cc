@@ -47,8 +47,8 @@ void AtomicFile::Commit() {
   std::error_code ec;
   std::filesystem::rename(tmp_, path_, ec);
   if (ec) {
-    throw Error(ErrorCode::kInvalidArgument, path_.string(), "cannot be renamed into place: " +
-                                                                 ec.message());
+    throw Error(ErrorCode::kInvalidArgument, path_.string(),
+                "cannot be renamed into place: " + ec.message());
   }
   committed_ = true;
 }

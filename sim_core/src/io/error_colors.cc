@@ -13,12 +13,12 @@ Rgb Lerp(const Rgb& a, const Rgb& b, double t) {
   return c;
 }
 
-constexpr Rgb kGougeDeep{30, 40, 160};    // far below the band
-constexpr Rgb kGougeNear{70, 200, 230};   // just below the band
-constexpr Rgb kOkEdge{150, 215, 110};     // at the band's edges
-constexpr Rgb kOkMid{30, 130, 60};        // the band's middle: dark green, as in the paper's Fig. 8
-constexpr Rgb kUnderNear{250, 220, 60};   // just above the band
-constexpr Rgb kUnderFar{200, 30, 30};     // far above the band
+constexpr Rgb kGougeDeep{30, 40, 160};   // far below the band
+constexpr Rgb kGougeNear{70, 200, 230};  // just below the band
+constexpr Rgb kOkEdge{150, 215, 110};    // at the band's edges
+constexpr Rgb kOkMid{30, 130, 60};       // the band's middle: dark green, as in the paper's Fig. 8
+constexpr Rgb kUnderNear{250, 220, 60};  // just above the band
+constexpr Rgb kUnderFar{200, 30, 30};    // far above the band
 constexpr Rgb kNoStock{128, 128, 128};
 
 }  // namespace

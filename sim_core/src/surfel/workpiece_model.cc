@@ -1,5 +1,66 @@
-// STUB
 #include "surfgrind/sim/surfel/workpiece_model.h"
+
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <string>
+
+#include "surfel/sampling.h"
+#include "surfel/stock_caster.h"
+#include "surfgrind/sim/error.h"
+
 namespace surfgrind::sim {
-std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(std::span<const SurfacePatch* const>, const SamplingSpec&, const StockSpec&, const BuildOptions&) { return nullptr; }
+namespace {
+
+double MsSince(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
+
+std::string Str(double x) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.6g", x);
+  return buf;
+}
+
+}  // namespace
+
+std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
+    std::span<const SurfacePatch* const> patches, const SamplingSpec& sampling,
+    const StockSpec& stock, const BuildOptions& options) {
+  if (patches.empty()) ThrowInvalid("design", "has no patch");
+  if (!(std::isfinite(sampling.spacing_mm) && sampling.spacing_mm > 0)) {
+    ThrowInvalid("sampling.spacingMm", "is " + Str(sampling.spacing_mm) + ", expected > 0");
+  }
+  if (!(std::isfinite(sampling.boundary_interval_mm) && sampling.boundary_interval_mm > 0)) {
+    ThrowInvalid("sampling.boundaryIntervalMm",
+                 "is " + Str(sampling.boundary_interval_mm) + ", expected > 0");
+  }
+  auto model = std::make_shared<WorkpieceModel>();
+  auto t0 = std::chrono::steady_clock::now();
+  internal::SamplePatches(patches, sampling, options.max_surfels, *model);
+  model->timings.sample_ms = MsSince(t0);
+
+  t0 = std::chrono::steady_clock::now();
+  model->d0_mm.resize(model->size());
+  if (stock.kind == StockSpec::Kind::kUniformAllowance) {
+    if (!std::isfinite(stock.uniform_allowance_mm)) {
+      ThrowInvalid("stock.uniformAllowanceMm", "is not finite");
+    }
+    std::fill(model->d0_mm.begin(), model->d0_mm.end(),
+              static_cast<float>(stock.uniform_allowance_mm));
+  } else {
+    if (stock.mesh == nullptr || stock.mesh->triangles.empty()) {
+      ThrowInvalid("stock.meshFile", "holds no triangle");
+    }
+    if (!(std::isfinite(stock.max_allowance_mm) && stock.max_allowance_mm > 0)) {
+      ThrowInvalid("stock.maxAllowanceMm", "is " + Str(stock.max_allowance_mm) + ", expected > 0");
+    }
+    const internal::StockCaster caster(*stock.mesh);
+    model->no_hit_count = caster.Cast(model->p_WB, model->n_W,
+                                      static_cast<float>(stock.max_allowance_mm), model->d0_mm);
+  }
+  model->timings.stock_ms = MsSince(t0);
+  return model;
+}
+
+}  // namespace surfgrind::sim

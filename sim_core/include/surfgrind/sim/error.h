@@ -19,7 +19,8 @@ const char* ErrorCodeName(ErrorCode code);
 
 // Thrown for bad caller input at the boundaries (job validation, file readers, model build).
 // `where` names the file or the field path (`workpiece.design.patches[0].knotsU`); `reason` says
-// what is wrong with the value and the limit, e.g. "has 5 knots, expected countU + degreeU + 1 = 4".
+// what is wrong with the value and the limit, e.g. "has 5 knots, expected countU + degreeU + 1 =
+// 4".
 class Error : public std::runtime_error {
  public:
   Error(ErrorCode code, std::string where, std::string reason);

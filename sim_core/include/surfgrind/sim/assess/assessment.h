@@ -15,16 +15,17 @@ struct ToleranceBand {
 
 enum class ErrorClass : uint8_t { kOk = 0, kUndercut = 1, kGouge = 2, kNoStock = 3 };
 
+// Displacements are float, so the band is compared in float too (Assess does the same).
 inline ErrorClass Classify(float d_mm, const ToleranceBand& band) {
   if (!(d_mm == d_mm)) return ErrorClass::kNoStock;  // NaN: no stock hit
-  if (d_mm > band.upper_mm) return ErrorClass::kUndercut;
-  if (d_mm < band.lower_mm) return ErrorClass::kGouge;
+  if (d_mm > static_cast<float>(band.upper_mm)) return ErrorClass::kUndercut;
+  if (d_mm < static_cast<float>(band.lower_mm)) return ErrorClass::kGouge;
   return ErrorClass::kOk;
 }
 
 struct Assessment {
-  uint64_t count[4] = {0, 0, 0, 0};  // by ErrorClass
-  double area_mm2[4] = {0, 0, 0, 0}; // by ErrorClass
+  uint64_t count[4] = {0, 0, 0, 0};                        // by ErrorClass
+  double area_mm2[4] = {0, 0, 0, 0};                       // by ErrorClass
   double min_mm = 0, max_mm = 0, mean_mm = 0, rms_mm = 0;  // over surfels with stock
 
   uint64_t with_stock() const { return count[0] + count[1] + count[2]; }

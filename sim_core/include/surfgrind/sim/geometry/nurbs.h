@@ -15,9 +15,9 @@ namespace surfgrind::sim {
 struct NurbsSurface {
   int degree_u = 1, degree_v = 1;
   int count_u = 2, count_v = 2;
-  std::vector<double> knots_u, knots_v;          // count + degree + 1 each, non-decreasing
-  std::vector<Eigen::Vector3d> control_points;   // mm, u fastest: index i + count_u * j
-  std::vector<double> weights;                   // empty (all 1) or one per control point, > 0
+  std::vector<double> knots_u, knots_v;         // count + degree + 1 each, non-decreasing
+  std::vector<Eigen::Vector3d> control_points;  // mm, u fastest: index i + count_u * j
+  std::vector<double> weights;                  // empty (all 1) or one per control point, > 0
   bool reverse_normal = false;
 };
 

@@ -3,8 +3,8 @@
 // while grinding lives in SurfelState (surfel_state.h).
 //
 // Per-surfel data is structure-of-arrays: one contiguous array per attribute, all of length
-// size(), indexed by the surfel id. Surfels are stored patch by patch; within a patch, the grid
-// samples row by row (u fastest), then the boundary surfels, so nearby ids are nearby in space.
+// size(), indexed by the surfel id. The grid surfels come first, patch by patch and row by row
+// (u fastest), so nearby ids are nearby in space; the boundary surfels of all patches follow.
 #pragma once
 
 #include <Eigen/Core>
@@ -24,14 +24,14 @@ namespace surfgrind::sim {
 struct StockSpec {
   enum class Kind { kUniformAllowance, kMesh };
   Kind kind = Kind::kUniformAllowance;
-  double uniform_allowance_mm = 0.0;  // kUniformAllowance: d = this for every surfel
-  const TriangleMesh* mesh = nullptr; // kMesh: not owned; only used during the build
-  double max_allowance_mm = 5.0;      // kMesh: rays search [-max, +max] along the normal
+  double uniform_allowance_mm = 0.0;   // kUniformAllowance: d = this for every surfel
+  const TriangleMesh* mesh = nullptr;  // kMesh: not owned; only used during the build
+  double max_allowance_mm = 5.0;       // kMesh: rays search [-max, +max] along the normal
 };
 
 struct SamplingSpec {
-  double spacing_mm = 1.0;           // target neighbour distance, > 0
-  double boundary_interval_mm = 0.5; // boundary re-sampling interval e, > 0
+  double spacing_mm = 1.0;            // target neighbour distance, > 0
+  double boundary_interval_mm = 0.5;  // boundary re-sampling interval e, > 0
 };
 
 // Surfel kinds.
@@ -43,9 +43,10 @@ enum class SurfelKind : uint8_t {
 struct PatchInfo {
   std::string name;
   int grid_nu = 0, grid_nv = 0;  // the patch's (u,v) grid size before trimming
-  uint32_t first = 0;            // first surfel id of the patch
-  uint32_t grid_count = 0;       // grid surfels kept (inside the trim)
-  uint32_t boundary_count = 0;   // boundary surfels inserted
+  uint32_t grid_first = 0;       // the patch's grid surfels are [grid_first, +grid_count)
+  uint32_t grid_count = 0;       // grid surfels kept (inside the trim, poles merged)
+  uint32_t boundary_first = 0;   // its boundary surfels are [boundary_first, +boundary_count)
+  uint32_t boundary_count = 0;
 };
 
 struct BuildTimings {
@@ -63,13 +64,13 @@ class WorkpieceModel {
   std::vector<uint32_t> patch_id;     // index into patches
 
   // --- Cold: build, normal updates, rendering ---
-  std::vector<Eigen::Vector3f> t_u;   // unit tangent along the grid's u line (boundary: along it)
-  std::vector<Eigen::Vector3f> t_v;   // unit tangent along the grid's v line (boundary: inward)
+  std::vector<Eigen::Vector3f> t_u;  // unit tangent along the grid's u line (boundary: along it)
+  std::vector<Eigen::Vector3f> t_v;  // unit tangent along the grid's v line (boundary: inward)
   // Grid neighbours, explicit: grid surfels [-u, +u, -v, +v]; boundary surfels [previous, next
   // along the boundary, nearest grid surfel inside, -1]. -1 means none.
   std::vector<std::array<int32_t, 4>> neighbours;
-  std::vector<float> radius_mm;       // disc radius
-  std::vector<float> d0_mm;           // displacement to the stock at build time; NaN: no stock hit
+  std::vector<float> radius_mm;  // disc radius
+  std::vector<float> d0_mm;      // displacement to the stock at build time; NaN: no stock hit
   std::vector<SurfelKind> kind;
 
   // Surfels whose displaced normal depends on surfel i although i does not list them as
@@ -78,7 +79,8 @@ class WorkpieceModel {
   std::vector<uint32_t> extra_dependents;
 
   std::vector<PatchInfo> patches;
-  size_t no_hit_count = 0;  // surfels with no stock within max_allowance_mm
+  size_t grid_surfel_count = 0;  // ids [0, grid_surfel_count) are grid surfels
+  size_t no_hit_count = 0;       // surfels with no stock within max_allowance_mm
   BuildTimings timings;
 };
 
@@ -87,9 +89,9 @@ inline constexpr size_t kHotBytesPerSurfel =
     sizeof(Eigen::Vector3f) * 2 + sizeof(float) + sizeof(uint32_t)  // model: p, n, area, patch
     + sizeof(float) + sizeof(Eigen::Vector3f) + sizeof(uint8_t);    // state: d, n_WD, flags
 // Bytes per surfel of every per-surfel array (model and state), excluding the CSR extras.
-inline constexpr size_t kTotalBytesPerSurfel =
-    kHotBytesPerSurfel + sizeof(Eigen::Vector3f) * 2 + sizeof(std::array<int32_t, 4>) +
-    sizeof(float) * 2 + sizeof(SurfelKind);
+inline constexpr size_t kTotalBytesPerSurfel = kHotBytesPerSurfel + sizeof(Eigen::Vector3f) * 2 +
+                                               sizeof(std::array<int32_t, 4>) + sizeof(float) * 2 +
+                                               sizeof(SurfelKind);
 static_assert(kHotBytesPerSurfel <= 64, "the hot surfel state must stay within 64 bytes");
 
 // Builds the model: samples every patch (sampling.h), inserts boundary surfels, displaces each
