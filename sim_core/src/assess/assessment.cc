@@ -39,6 +39,15 @@ __attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const flo
                                                                        const float* __restrict a,
                                                                        size_t n, float lo, float hi,
                                                                        Partial& out) {
+  // Sums are taken of x - ref, ref the block's first value with stock: neighbouring surfels have
+  // similar errors, so the float partial sums stay small and exact to a few ulps of the spread.
+  float ref = 0.0f;
+  for (size_t k = 0; k < n; ++k) {
+    if (d[k] == d[k]) {
+      ref = d[k];
+      break;
+    }
+  }
   float s = 0, s2 = 0, mn = INFINITY, mx = -INFINITY;
   float a_under = 0, a_gouge = 0, a_nan = 0, a_all = 0;
   int c_under = 0, c_gouge = 0, c_nan = 0;
@@ -47,7 +56,7 @@ __attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const flo
   for (size_t k = 0; k < n; ++k) {
     const float x = d[k];
     const bool valid = x == x;
-    const float v = valid ? x : 0.0f;
+    const float v = valid ? x - ref : 0.0f;
     const int under = x > hi;  // false for NaN
     const int gouge = x < lo;  // false for NaN
     s += v;
@@ -62,8 +71,9 @@ __attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const flo
     c_gouge += gouge;
     c_nan += !valid;
   }
-  out.sum += s;
-  out.sum_sq += s2;
+  const double valid_n = static_cast<double>(n - c_nan);
+  out.sum += s + valid_n * ref;
+  out.sum_sq += s2 + 2.0 * ref * static_cast<double>(s) + valid_n * ref * ref;
   out.min = std::min(out.min, mn);
   out.max = std::max(out.max, mx);
   const uint64_t ok = n - c_under - c_gouge - c_nan;

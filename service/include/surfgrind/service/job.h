@@ -1,0 +1,53 @@
+// The job format (proto/surfgrind/v1/job.proto) at the edge: reading job files, validating them
+// with field-path errors, and converting them to sim_core's plain types. The CLI and the daemon
+// share this one conversion module; sim_core never sees protobuf.
+#pragma once
+
+#include <filesystem>
+#include <memory>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "surfgrind/sim/assess/assessment.h"
+#include "surfgrind/sim/geometry/patch.h"
+#include "surfgrind/sim/mesh/triangle_mesh.h"
+#include "surfgrind/sim/surfel/workpiece_model.h"
+#include "surfgrind/v1/job.pb.h"
+
+namespace surfgrind::service {
+
+// Parses proto JSON with protobuf's own parser. Unknown fields are an error that names them.
+// Throws surfgrind::Error (INVALID_ARGUMENT, where = source) whose reason names the field path in
+// the job's JSON spelling, e.g. "(workpiece.design.patches[0].degreeU): invalid value -1".
+v1::Job ParseJobJson(std::string_view json, const std::string& source);
+
+struct JobFile {
+  v1::Job job;
+  std::filesystem::path path;      // as given
+  std::filesystem::path base_dir;  // relative paths in the job resolve against this folder
+};
+
+// Reads and parses a job file: NOT_FOUND if it cannot be read, INVALID_ARGUMENT as above.
+JobFile LoadJobFile(const std::filesystem::path& path);
+
+// A workpiece's inputs in sim_core's types. Owns what sim_core only borrows.
+struct WorkpieceInputs {
+  std::vector<std::unique_ptr<sim::SurfacePatch>> patches;
+  std::vector<const sim::SurfacePatch*> patch_ptrs;  // views of `patches`, for the build
+  std::unique_ptr<sim::TriangleMesh> stock_mesh;     // set when the stock is a mesh file
+  sim::StockSpec stock;
+  sim::SamplingSpec sampling;
+  std::string design_source;  // "1 NURBS patch" or the STEP file's path
+  std::string stock_source;   // "uniform allowance 0.2 mm" or the mesh file's path
+};
+
+// Validates `w` (field paths start with `field`) and loads the files it names (STEP, stock mesh),
+// resolving relative paths against base_dir. Throws surfgrind::Error naming the field or file.
+WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem::path& base_dir,
+                                   const std::string& field = "workpiece");
+
+// Validates the tolerance band: present, finite, lower <= upper.
+sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& field = "tolerance");
+
+}  // namespace surfgrind::service

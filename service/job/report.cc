@@ -1,0 +1,67 @@
+#include "surfgrind/service/report.h"
+
+#include <google/protobuf/util/json_util.h>
+
+#include "surfgrind/sim/error.h"
+#include "surfgrind/sim/io/atomic_file.h"
+
+namespace surfgrind::service {
+
+v1::ModelReport MakeModelReport(const sim::WorkpieceModel& model, const sim::Assessment& a,
+                                const sim::ErrorHistogram& h, const sim::ToleranceBand& band) {
+  using sim::ErrorClass;
+  v1::ModelReport r;
+  r.set_surfel_count(model.size());
+  r.set_grid_surfel_count(model.grid_surfel_count);
+  r.set_boundary_surfel_count(model.size() - model.grid_surfel_count);
+  r.set_no_hit_count(model.no_hit_count);
+  r.set_patch_count(static_cast<uint32_t>(model.patches.size()));
+  r.set_lower_mm(band.lower_mm);
+  r.set_upper_mm(band.upper_mm);
+  if (a.with_stock() > 0) {  // otherwise there are no statistics to give (left unset)
+    v1::ErrorStatistics* e = r.mutable_error();
+    e->set_min_mm(a.min_mm);
+    e->set_max_mm(a.max_mm);
+    e->set_mean_mm(a.mean_mm);
+    e->set_rms_mm(a.rms_mm);
+  }
+  v1::ClassSummary* c = r.mutable_classes();
+  c->set_ok_count(a.count[static_cast<int>(ErrorClass::kOk)]);
+  c->set_undercut_count(a.count[static_cast<int>(ErrorClass::kUndercut)]);
+  c->set_gouge_count(a.count[static_cast<int>(ErrorClass::kGouge)]);
+  c->set_no_stock_count(a.count[static_cast<int>(ErrorClass::kNoStock)]);
+  c->set_ok_area_share(a.area_share(ErrorClass::kOk));
+  c->set_undercut_area_share(a.area_share(ErrorClass::kUndercut));
+  c->set_gouge_area_share(a.area_share(ErrorClass::kGouge));
+  c->set_no_stock_area_share(a.area_share(ErrorClass::kNoStock));
+  c->set_total_area_mm2(a.total_area_mm2());
+  v1::Histogram* hist = r.mutable_histogram();
+  hist->set_min_mm(h.min_mm);
+  hist->set_max_mm(h.max_mm);
+  hist->set_bin_width_mm(h.bin_width_mm);
+  for (uint64_t n : h.counts) hist->add_counts(n);
+  r.set_hot_bytes_per_surfel(sim::kHotBytesPerSurfel);
+  r.set_total_bytes_per_surfel(sim::kTotalBytesPerSurfel);
+  return r;
+}
+
+std::string ToJson(const google::protobuf::Message& message) {
+  google::protobuf::util::JsonPrintOptions options;
+  options.add_whitespace = true;
+  options.always_print_primitive_fields = true;
+  std::string out;
+  const auto status = google::protobuf::util::MessageToJsonString(message, &out, options);
+  if (!status.ok()) {
+    throw Error(ErrorCode::kInternal, message.GetTypeName(),
+                "cannot be written as JSON: " + std::string(status.message()));
+  }
+  return out;
+}
+
+void WriteJsonFile(const std::filesystem::path& path, const google::protobuf::Message& message) {
+  sim::AtomicFile out(path);
+  out.Write(ToJson(message));
+  out.Commit();
+}
+
+}  // namespace surfgrind::service
