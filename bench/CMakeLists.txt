@@ -1,0 +1,4 @@
+# Google Benchmark programs. Figures go to docs/PERFORMANCE.md; timing never goes into tests.
+add_executable(model_bench model_bench.cc)
+target_link_libraries(model_bench PRIVATE surfgrind::sim_core benchmark::benchmark surfgrind_warnings)
+target_include_directories(model_bench PRIVATE ${PROJECT_SOURCE_DIR}/tests)

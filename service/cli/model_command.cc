@@ -37,23 +37,25 @@ void PrintSummary(const std::string& out_dir, const service::WorkpieceInputs& in
               static_cast<unsigned long long>(r.no_hit_count()));
   std::printf("  tolerance  [%+.4f, %+.4f] mm\n", r.lower_mm(), r.upper_mm());
   if (r.has_error()) {
-    std::printf("  error      min %+.4f  max %+.4f  mean %+.4f  rms %.4f mm\n",
-                r.error().min_mm(), r.error().max_mm(), r.error().mean_mm(), r.error().rms_mm());
+    std::printf("  error      min %+.4f  max %+.4f  mean %+.4f  rms %.4f mm\n", r.error().min_mm(),
+                r.error().max_mm(), r.error().mean_mm(), r.error().rms_mm());
   } else {
     std::printf("  error      unknown: no surfel found stock\n");
   }
-  std::printf("  classes    ok %llu (%.1f %%)  undercut %llu (%.1f %%)  gouge %llu (%.1f %%)  "
-              "no stock %llu (%.1f %%) of %.1f mm^2\n",
-              static_cast<unsigned long long>(c.ok_count()), 100 * c.ok_area_share(),
-              static_cast<unsigned long long>(c.undercut_count()), 100 * c.undercut_area_share(),
-              static_cast<unsigned long long>(c.gouge_count()), 100 * c.gouge_area_share(),
-              static_cast<unsigned long long>(c.no_stock_count()), 100 * c.no_stock_area_share(),
-              c.total_area_mm2());
+  std::printf(
+      "  classes    ok %llu (%.1f %%)  undercut %llu (%.1f %%)  gouge %llu (%.1f %%)  "
+      "no stock %llu (%.1f %%) of %.1f mm^2\n",
+      static_cast<unsigned long long>(c.ok_count()), 100 * c.ok_area_share(),
+      static_cast<unsigned long long>(c.undercut_count()), 100 * c.undercut_area_share(),
+      static_cast<unsigned long long>(c.gouge_count()), 100 * c.gouge_area_share(),
+      static_cast<unsigned long long>(c.no_stock_count()), 100 * c.no_stock_area_share(),
+      c.total_area_mm2());
   const auto& t = r.timings();
-  std::printf("  timings    load %.1f  sample %.1f  stock %.1f  normals %.1f  assess %.2f  "
-              "write %.1f  total %.1f ms\n",
-              t.load_ms(), t.sample_ms(), t.stock_ms(), t.normals_ms(), t.assess_ms(),
-              t.write_ms(), t.total_ms());
+  std::printf(
+      "  timings    load %.1f  sample %.1f  stock %.1f  normals %.1f  assess %.2f  "
+      "write %.1f  total %.1f ms\n",
+      t.load_ms(), t.sample_ms(), t.stock_ms(), t.normals_ms(), t.assess_ms(), t.write_ms(),
+      t.total_ms());
   std::printf("  wrote      %s/report.json, %s/surfels.ply, %s/error_map.png\n", out_dir.c_str(),
               out_dir.c_str(), out_dir.c_str());
 }
@@ -62,8 +64,9 @@ void PrintSummary(const std::string& out_dir, const service::WorkpieceInputs& in
 
 void AddModelCommand(CLI::App& app, ModelOptions& o) {
   CLI::App* cmd = app.add_subcommand(
-      "model", "Build the surfel model of a job's workpiece and assess its error against the "
-               "tolerance; writes report.json, surfels.ply and error_map.png");
+      "model",
+      "Build the surfel model of a job's workpiece and assess its error against the "
+      "tolerance; writes report.json, surfels.ply and error_map.png");
   cmd->add_option("job", o.job_path, "Job file (proto JSON)")->required();
   cmd->add_option("--out", o.out_dir, "Output folder (created if missing)")->required();
   cmd->add_flag("--json", o.json, "Print the report JSON on stdout instead of the summary");
@@ -100,9 +103,9 @@ int RunModel(const ModelOptions& o) {
 
   t0 = Clock::now();
   const sim::Assessment a = sim::Assess(state.d_mm, model->area_mm2, band);
-  const sim::ErrorHistogram h =
-      a.with_stock() > 0 ? sim::Histogram(state.d_mm, a.min_mm, a.max_mm, kHistogramBins)
-                         : sim::ErrorHistogram{};
+  const sim::ErrorHistogram h = a.with_stock() > 0
+                                    ? sim::Histogram(state.d_mm, a.min_mm, a.max_mm, kHistogramBins)
+                                    : sim::ErrorHistogram{};
   timings.set_assess_ms(Ms(t0));
 
   t0 = Clock::now();

@@ -41,7 +41,8 @@ sim::NurbsSurface NurbsFromProto(const v1::NurbsPatch& p, const std::string& whe
   s.knots_u.assign(p.knots_u().begin(), p.knots_u().end());
   s.knots_v.assign(p.knots_v().begin(), p.knots_v().end());
   s.control_points.reserve(p.control_points_mm_size());
-  for (const v1::Vec3& c : p.control_points_mm()) s.control_points.emplace_back(c.x(), c.y(), c.z());
+  for (const v1::Vec3& c : p.control_points_mm())
+    s.control_points.emplace_back(c.x(), c.y(), c.z());
   s.weights.assign(p.weights().begin(), p.weights().end());
   s.reverse_normal = p.reverse_normal();
   sim::ValidateNurbs(s, where);
@@ -64,8 +65,8 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
   const double h = w.sampling().spacing_mm();
   RequireFinite(h, sampling + ".spacingMm");
   if (!(h > 0)) {
-    ThrowInvalid(sampling + ".spacingMm", "is " + Str(h) + (h == 0 ? " (or missing)" : "") +
-                                              ", expected > 0");
+    ThrowInvalid(sampling + ".spacingMm",
+                 "is " + Str(h) + (h == 0 ? " (or missing)" : "") + ", expected > 0");
   }
   in.sampling.spacing_mm = h;
   in.sampling.boundary_interval_mm = h / 2;
@@ -88,11 +89,11 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
   if (has_patches) {
     for (int k = 0; k < d.patches_size(); ++k) {
       const std::string where = design + ".patches[" + std::to_string(k) + "]";
-      in.patches.push_back(std::make_unique<sim::NurbsPatch>(NurbsFromProto(d.patches(k), where),
-                                                             where));
+      in.patches.push_back(
+          std::make_unique<sim::NurbsPatch>(NurbsFromProto(d.patches(k), where), where));
     }
-    in.design_source = std::to_string(d.patches_size()) + " NURBS patch" +
-                       (d.patches_size() == 1 ? "" : "es");
+    in.design_source =
+        std::to_string(d.patches_size()) + " NURBS patch" + (d.patches_size() == 1 ? "" : "es");
   } else {
     const auto path = Resolve(d.step_file(), base_dir);
     try {
@@ -111,8 +112,7 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
   if (s.has_max_allowance_mm()) {
     RequireFinite(s.max_allowance_mm(), stock + ".maxAllowanceMm");
     if (!(s.max_allowance_mm() > 0)) {
-      ThrowInvalid(stock + ".maxAllowanceMm",
-                   "is " + Str(s.max_allowance_mm()) + ", expected > 0");
+      ThrowInvalid(stock + ".maxAllowanceMm", "is " + Str(s.max_allowance_mm()) + ", expected > 0");
     }
     in.stock.max_allowance_mm = s.max_allowance_mm();
   }
@@ -148,8 +148,8 @@ sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& fie
   RequireFinite(t.lower_mm(), field + ".lowerMm");
   RequireFinite(t.upper_mm(), field + ".upperMm");
   if (t.lower_mm() > t.upper_mm()) {
-    ThrowInvalid(field, "lowerMm (" + Str(t.lower_mm()) + ") is above upperMm (" +
-                            Str(t.upper_mm()) + ")");
+    ThrowInvalid(
+        field, "lowerMm (" + Str(t.lower_mm()) + ") is above upperMm (" + Str(t.upper_mm()) + ")");
   }
   return {t.lower_mm(), t.upper_mm()};
 }

@@ -44,8 +44,8 @@ v1::Job ParseJobJson(std::string_view json, const std::string& source) {
   const auto status = google::protobuf::util::JsonStringToMessage(
       google::protobuf::StringPiece(json.data(), json.size()), &job, options);
   if (!status.ok()) {
-    ThrowInvalid(source, "is not a valid job: " +
-                             ToJsonFieldNames(OneLine(std::string(status.message()))));
+    ThrowInvalid(source,
+                 "is not a valid job: " + ToJsonFieldNames(OneLine(std::string(status.message()))));
   }
   return job;
 }

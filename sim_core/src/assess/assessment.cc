@@ -50,37 +50,40 @@ __attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const flo
   }
   float s = 0, s2 = 0, mn = INFINITY, mx = -INFINITY;
   float a_under = 0, a_gouge = 0, a_nan = 0, a_all = 0;
-  int c_under = 0, c_gouge = 0, c_nan = 0;
+  float c_under = 0, c_gouge = 0, c_nan = 0;  // exact: a block has far fewer than 2^24 values
 #pragma omp simd reduction(+ : s, s2, a_under, a_gouge, a_nan, a_all, c_under, c_gouge, c_nan) \
     reduction(min : mn) reduction(max : mx)
   for (size_t k = 0; k < n; ++k) {
     const float x = d[k];
-    const bool valid = x == x;
-    const float v = valid ? x - ref : 0.0f;
-    const int under = x > hi;  // false for NaN
-    const int gouge = x < lo;  // false for NaN
+    const float under = x > hi ? 1.0f : 0.0f;  // comparisons with NaN are false
+    const float gouge = x < lo ? 1.0f : 0.0f;
+    const float nan = x == x ? 0.0f : 1.0f;
+    const float v = x == x ? x - ref : 0.0f;
     s += v;
     s2 += v * v;
-    mn = std::min(mn, valid ? x : INFINITY);
-    mx = std::max(mx, valid ? x : -INFINITY);
-    a_under += under ? a[k] : 0.0f;
-    a_gouge += gouge ? a[k] : 0.0f;
-    a_nan += valid ? 0.0f : a[k];
+    mn = std::min(mn, x == x ? x : INFINITY);
+    mx = std::max(mx, x == x ? x : -INFINITY);
+    a_under += under * a[k];
+    a_gouge += gouge * a[k];
+    a_nan += nan * a[k];
     a_all += a[k];
     c_under += under;
     c_gouge += gouge;
-    c_nan += !valid;
+    c_nan += nan;
   }
-  const double valid_n = static_cast<double>(n - c_nan);
-  out.sum += s + valid_n * ref;
-  out.sum_sq += s2 + 2.0 * ref * static_cast<double>(s) + valid_n * ref * ref;
   out.min = std::min(out.min, mn);
   out.max = std::max(out.max, mx);
-  const uint64_t ok = n - c_under - c_gouge - c_nan;
+  const uint64_t n_under = static_cast<uint64_t>(c_under), n_gouge = static_cast<uint64_t>(c_gouge),
+                 n_nan = static_cast<uint64_t>(c_nan);
+  const uint64_t ok = n - n_under - n_gouge - n_nan;
+  const double valid_n = static_cast<double>(n - n_nan);
+  out.sum += s + valid_n * ref;
+  out.sum_sq += s2 + 2.0 * ref * static_cast<double>(s) + valid_n * ref * ref;
+
   out.count[static_cast<int>(ErrorClass::kOk)] += ok;
-  out.count[static_cast<int>(ErrorClass::kUndercut)] += c_under;
-  out.count[static_cast<int>(ErrorClass::kGouge)] += c_gouge;
-  out.count[static_cast<int>(ErrorClass::kNoStock)] += c_nan;
+  out.count[static_cast<int>(ErrorClass::kUndercut)] += n_under;
+  out.count[static_cast<int>(ErrorClass::kGouge)] += n_gouge;
+  out.count[static_cast<int>(ErrorClass::kNoStock)] += n_nan;
   out.area[static_cast<int>(ErrorClass::kOk)] += a_all - a_under - a_gouge - a_nan;
   out.area[static_cast<int>(ErrorClass::kUndercut)] += a_under;
   out.area[static_cast<int>(ErrorClass::kGouge)] += a_gouge;

@@ -85,6 +85,18 @@ struct PatchGrid {
   std::vector<uint8_t> pole;   // grid index -> 1 where the sample is a merged pole
 };
 
+void Reserve(WorkpieceModel& m, size_t n) {
+  m.p_WB.reserve(n);
+  m.n_W.reserve(n);
+  m.area_mm2.reserve(n);
+  m.patch_id.reserve(n);
+  m.t_u.reserve(n);
+  m.t_v.reserve(n);
+  m.neighbours.reserve(n);
+  m.radius_mm.reserve(n);
+  m.kind.reserve(n);
+}
+
 void Resize(WorkpieceModel& m, size_t n) {
   m.p_WB.resize(n);
   m.n_W.resize(n);
@@ -169,7 +181,15 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
                       " surfels (the limit); use a larger spacingMm");
     }
   }
-  // 2. Evaluate every grid into the (uncompacted) arrays, rows in parallel.
+  // 2. Evaluate every grid into the (uncompacted) arrays, rows in parallel. Room for the
+  // boundary surfels is reserved now (about perimeter / e of them), so appending them later
+  // does not copy the arrays.
+  size_t boundary_estimate = 1024;
+  for (const PatchGrid& pg : grids) {
+    boundary_estimate +=
+        static_cast<size_t>(2.5 * (pg.lines.us.size() + pg.lines.vs.size()) * h / e);
+  }
+  Reserve(m, total + boundary_estimate);
   Resize(m, total);
   std::vector<uint8_t> keep(total, 1);
   m.patches.resize(patches.size());
@@ -182,7 +202,9 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const bool trimmed = patch.IsTrimmed();
     const size_t rows_per_task = std::max<size_t>(1, 4096 / nu);
     tbb::parallel_for(tbb::blocked_range<size_t>(0, nv, rows_per_task), [&](const auto& r) {
-      std::vector<SurfaceFrame> f(nu * r.size());
+      // One buffer per worker thread, reused by all its tasks (no allocation per task).
+      thread_local std::vector<SurfaceFrame> f;
+      f.resize(nu * r.size());
       patch.EvaluateGrid(us, std::span(vs).subspan(r.begin(), r.size()), f);
       for (size_t j = r.begin(); j < r.end(); ++j) {
         const double wv = 0.5 * (vs[std::min(j + 1, nv - 1)] - vs[j > 0 ? j - 1 : 0]);
@@ -321,7 +343,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const int64_t nu = static_cast<int64_t>(us.size()), nv = static_cast<int64_t>(vs.size());
     const ParamBox box = patch.Domain();
     m.patches[k].boundary_first = static_cast<uint32_t>(m.size());
-    for (const std::vector<Eigen::Vector2d>& line : patch.BoundaryPolylines(e / 4)) {
+    for (const std::vector<Eigen::Vector2d>& line : patch.BoundaryPolylines(e)) {
       if (line.size() < 2) continue;
       std::vector<SurfaceFrame> lf(line.size());
       patch.Evaluate(line, lf);

@@ -17,11 +17,16 @@ enum ExitCode : int {
 
 inline int ExitCodeFor(ErrorCode code) {
   switch (code) {
-    case ErrorCode::kInvalidArgument: return kExitInvalidInput;
-    case ErrorCode::kNotFound: return kExitNotFound;
-    case ErrorCode::kResourceExhausted: return kExitResourceExhausted;
-    case ErrorCode::kFailedPrecondition: return kExitFailedPrecondition;
-    case ErrorCode::kInternal: return kExitInternal;
+    case ErrorCode::kInvalidArgument:
+      return kExitInvalidInput;
+    case ErrorCode::kNotFound:
+      return kExitNotFound;
+    case ErrorCode::kResourceExhausted:
+      return kExitResourceExhausted;
+    case ErrorCode::kFailedPrecondition:
+      return kExitFailedPrecondition;
+    case ErrorCode::kInternal:
+      return kExitInternal;
   }
   return kExitInternal;
 }

@@ -16,9 +16,9 @@ enum SurfelFlags : uint8_t {
 };
 
 struct SurfelState {
-  std::vector<float> d_mm;            // displacement along n_W from the design, mm (the error)
-  std::vector<Eigen::Vector3f> n_WD;  // unit normal of the displaced surface (paper Eq. 4)
-  std::vector<uint8_t> flags;         // SurfelFlags
+  SurfelArray<float> d_mm;            // displacement along n_W from the design, mm (the error)
+  SurfelArray<Eigen::Vector3f> n_WD;  // unit normal of the displaced surface (paper Eq. 4)
+  SurfelArray<uint8_t> flags;         // SurfelFlags
 
   // The displaced point p_WB + d n_W (the base point where d is NaN).
   Eigen::Vector3f DisplacedPoint(const WorkpieceModel& model, size_t i) const;

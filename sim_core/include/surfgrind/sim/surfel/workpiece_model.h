@@ -17,6 +17,7 @@
 
 #include "surfgrind/sim/geometry/patch.h"
 #include "surfgrind/sim/mesh/triangle_mesh.h"
+#include "surfgrind/sim/surfel/surfel_array.h"
 
 namespace surfgrind::sim {
 
@@ -58,20 +59,20 @@ class WorkpieceModel {
   size_t size() const { return p_WB.size(); }
 
   // --- Hot: read by every contact step (see kHotBytesPerSurfel) ---
-  std::vector<Eigen::Vector3f> p_WB;  // base point on the design surface, mm
-  std::vector<Eigen::Vector3f> n_W;   // unit design normal, pointing from the design to the stock
-  std::vector<float> area_mm2;        // design area the surfel stands for (0 for boundary surfels)
-  std::vector<uint32_t> patch_id;     // index into patches
+  SurfelArray<Eigen::Vector3f> p_WB;  // base point on the design surface, mm
+  SurfelArray<Eigen::Vector3f> n_W;   // unit design normal, pointing from the design to the stock
+  SurfelArray<float> area_mm2;        // design area the surfel stands for (0 for boundary surfels)
+  SurfelArray<uint32_t> patch_id;     // index into patches
 
   // --- Cold: build, normal updates, rendering ---
-  std::vector<Eigen::Vector3f> t_u;  // unit tangent along the grid's u line (boundary: along it)
-  std::vector<Eigen::Vector3f> t_v;  // unit tangent along the grid's v line (boundary: inward)
+  SurfelArray<Eigen::Vector3f> t_u;  // unit tangent along the grid's u line (boundary: along it)
+  SurfelArray<Eigen::Vector3f> t_v;  // unit tangent along the grid's v line (boundary: inward)
   // Grid neighbours, explicit: grid surfels [-u, +u, -v, +v]; boundary surfels [previous, next
   // along the boundary, nearest grid surfel inside, -1]. -1 means none.
-  std::vector<std::array<int32_t, 4>> neighbours;
-  std::vector<float> radius_mm;  // disc radius
-  std::vector<float> d0_mm;      // displacement to the stock at build time; NaN: no stock hit
-  std::vector<SurfelKind> kind;
+  SurfelArray<std::array<int32_t, 4>> neighbours;
+  SurfelArray<float> radius_mm;  // disc radius
+  SurfelArray<float> d0_mm;      // displacement to the stock at build time; NaN: no stock hit
+  SurfelArray<SurfelKind> kind;
 
   // Surfels whose displaced normal depends on surfel i although i does not list them as
   // neighbours (boundary surfels that name i as their inside neighbour): CSR over all surfels.

@@ -1,0 +1,285 @@
+#!/usr/bin/python3
+"""End-to-end tests of `surfgrind model`: the real CLI on job files, its outputs read back with
+third-party readers (VTK's vtkPLYReader, which ParaView uses; meshio; pypng). Expected values come
+from the geometry of the inputs, never from earlier output."""
+import argparse
+import json
+import math
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import unittest
+
+ARGS = None
+
+PLATE = {
+    "workpiece": {
+        "design": {"patches": [{
+            "degreeU": 1, "degreeV": 1, "countU": 2, "countV": 2,
+            "knotsU": [0, 0, 1, 1], "knotsV": [0, 0, 1, 1],
+            "controlPointsMm": [{"x": 0, "y": 0, "z": 0}, {"x": 100, "y": 0, "z": 0},
+                                {"x": 0, "y": 50, "z": 0}, {"x": 100, "y": 50, "z": 0}]}]},
+        "stock": {"uniformAllowanceMm": 0.2},
+        "sampling": {"spacingMm": 0.25},
+    },
+    "tolerance": {"lowerMm": -0.02, "upperMm": 0.02},
+}
+
+
+def run_cli(*args):
+    return subprocess.run([ARGS.cli, *args], capture_output=True, text=True, timeout=300)
+
+
+def write_binary_stl(path, triangles):
+    with open(path, "wb") as f:
+        f.write(b"solid written by the test, binary despite this word".ljust(80, b" "))
+        f.write(struct.pack("<I", len(triangles)))
+        for tri in triangles:
+            f.write(struct.pack("<3f", 0, 0, 0))
+            for v in tri:
+                f.write(struct.pack("<3f", *v))
+            f.write(b"\0\0")
+
+
+def read_vtk_ply(path):
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+    r = vtk.vtkPLYReader()
+    r.SetFileName(path)
+    r.Update()
+    out = r.GetOutput()
+    return vtk_to_numpy(out.GetPoints().GetData()), out
+
+
+class Workdir(unittest.TestCase):
+    def setUp(self):
+        self.tmp = tempfile.TemporaryDirectory(prefix="surfgrind_cli_")
+        self.dir = self.tmp.name
+
+    def tearDown(self):
+        self.tmp.cleanup()
+
+    def job(self, job, name="job.json"):
+        path = os.path.join(self.dir, name)
+        with open(path, "w") as f:
+            f.write(job if isinstance(job, str) else json.dumps(job, indent=1))
+        return path
+
+    def model(self, job):
+        out = os.path.join(self.dir, "out")
+        res = run_cli("model", self.job(job), "--out", out)
+        return res, out
+
+
+class PlateExample(Workdir):
+    def test_bundled_example_runs_and_its_outputs_read_back_in_third_party_readers(self):
+        out = os.path.join(self.dir, "out")
+        res = run_cli("model", os.path.join(ARGS.source, "examples/plate.json"), "--out", out)
+        self.assertEqual(res.returncode, 0, res.stderr)
+        self.assertIn("surfels", res.stdout)
+        with open(os.path.join(out, "report.json")) as f:
+            report = json.load(f)
+        # 100 x 50 mm at 0.25 mm: a 401 x 201 grid. Boundary re-sampling at e = 0.125 mm puts 2400
+        # surfels on the 300 mm perimeter, of which every second one coincides with a grid surfel.
+        self.assertEqual(int(report["gridSurfelCount"]), 401 * 201)
+        self.assertEqual(int(report["boundarySurfelCount"]), 1200)
+        n = int(report["surfelCount"])
+        self.assertEqual(n, 401 * 201 + 1200)
+        self.assertEqual(int(report["noHitCount"]), 0)
+        # A 0.2 mm allowance against a +-0.02 mm band: everything is undercut.
+        self.assertEqual(int(report["classes"]["undercutCount"]), n)
+        self.assertAlmostEqual(report["classes"]["undercutAreaShare"], 1.0)
+        self.assertAlmostEqual(report["classes"]["totalAreaMm2"], 5000.0, delta=0.05)
+        for k in ("minMm", "maxMm", "meanMm", "rmsMm"):
+            self.assertAlmostEqual(report["error"][k], 0.2, places=6)
+        pts, poly = read_vtk_ply(os.path.join(out, "surfels.ply"))
+        self.assertEqual(len(pts), n)
+        self.assertAlmostEqual(float(pts[:, 2].min()), 0.2, places=5)
+        self.assertAlmostEqual(float(pts[:, 2].max()), 0.2, places=5)
+        self.assertAlmostEqual(float(pts[:, 0].max()), 100.0, places=4)
+        self.assertIsNotNone(poly.GetPointData().GetNormals())
+        import meshio
+        m = meshio.read(os.path.join(out, "surfels.ply"))
+        self.assertEqual(set(m.point_data) >= {"nx", "ny", "nz", "d", "cls", "red", "green", "blue"},
+                         True)
+        self.assertTrue((m.point_data["cls"] == 1).all())
+        self.assertAlmostEqual(float(m.point_data["d"].mean()), 0.2, places=6)
+        import png
+        with open(os.path.join(out, "error_map.png"), "rb") as f:
+            w, h, rows, info = png.Reader(file=f).asRGB8()
+            rows = [bytes(r) for r in rows]
+        self.assertEqual((w, h), (1280, 800))
+        # The part fills the middle of the left of the image: all of it undercut (red to yellow).
+        r, g, b = rows[h // 2][w * 3 // 8 * 3: w * 3 // 8 * 3 + 3]
+        self.assertGreater(r, 120)
+        self.assertGreater(r, b + 60)
+
+    def test_json_flag_prints_the_report(self):
+        out = os.path.join(self.dir, "out")
+        res = run_cli("model", os.path.join(ARGS.source, "examples/plate.json"), "--out", out,
+                      "--json")
+        self.assertEqual(res.returncode, 0, res.stderr)
+        self.assertEqual(int(json.loads(res.stdout)["surfelCount"]), 401 * 201 + 1200)
+
+
+class MeshStock(Workdir):
+    def test_tilted_stock_mesh_splits_the_plate_into_ok_and_undercut_halves(self):
+        # Stock z = 0.01 + 0.0002 x: above the 0.02 mm upper limit exactly where x > 50 mm.
+        z = lambda x: 0.01 + 0.0002 * x
+        corners = [(-10, -10), (110, -10), (110, 60), (-10, 60)]
+        p = [(x, y, z(x)) for x, y in corners]
+        write_binary_stl(os.path.join(self.dir, "stock.stl"), [(p[0], p[1], p[2]), (p[0], p[2], p[3])])
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["stock"] = {"meshFile": "stock.stl"}  # relative to the job's folder
+        job["workpiece"]["sampling"]["spacingMm"] = 0.5
+        res, out = self.model(job)
+        self.assertEqual(res.returncode, 0, res.stderr)
+        with open(os.path.join(out, "report.json")) as f:
+            c = json.load(f)["classes"]
+        self.assertAlmostEqual(c["undercutAreaShare"], 0.5, delta=0.006)  # one grid column
+        self.assertAlmostEqual(c["okAreaShare"], 0.5, delta=0.006)
+        self.assertEqual(int(c["gougeCount"]), 0)
+        import meshio
+        m = meshio.read(os.path.join(out, "surfels.ply"))
+        x, d = m.points[:, 0], m.point_data["d"]
+        self.assertLess(abs(d - z(x)).max(), 2e-5)
+        # Displaced normals are the stock plane's normal, (-0.0002, 0, 1) normalised.
+        nx = m.point_data["nx"]
+        self.assertLess(abs(nx + 0.0002).max(), 2e-5)
+
+    def test_stock_missing_over_part_of_the_plate_is_reported_as_no_hit(self):
+        p = [(-10, -10, 0.1), (40, -10, 0.1), (40, 60, 0.1), (-10, 60, 0.1)]
+        write_binary_stl(os.path.join(self.dir, "half.stl"), [(p[0], p[1], p[2]), (p[0], p[2], p[3])])
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["stock"] = {"meshFile": "half.stl"}
+        job["workpiece"]["sampling"]["spacingMm"] = 1.0
+        res, out = self.model(job)
+        self.assertEqual(res.returncode, 0, res.stderr)
+        with open(os.path.join(out, "report.json")) as f:
+            r = json.load(f)
+        self.assertAlmostEqual(r["classes"]["noStockAreaShare"], 0.6, delta=0.02)
+        self.assertEqual(int(r["noHitCount"]), int(r["classes"]["noStockCount"]))
+        self.assertIn("no stock hit", res.stdout)
+
+
+class StepDesign(Workdir):
+    def test_step_solid_with_a_hole_is_sampled_on_its_faces_inside_their_trims(self):
+        step = os.path.join(self.dir, "block.step")
+        subprocess.run([ARGS.step_fixture, step], check=True)
+        job = {"workpiece": {"design": {"stepFile": "block.step"},
+                             "stock": {"uniformAllowanceMm": 0.1},
+                             "sampling": {"spacingMm": 0.5}},
+               "tolerance": {"lowerMm": -0.05, "upperMm": 0.05}}
+        res, out = self.model(job)
+        self.assertEqual(res.returncode, 0, res.stderr)
+        with open(os.path.join(out, "report.json")) as f:
+            r = json.load(f)
+        self.assertEqual(r["patchCount"], 7)  # 6 box faces, one hole wall
+        # Box 40 x 30 x 20, less two discs of radius 5, plus the hole's wall.
+        area = 2 * (40 * 30 + 40 * 20 + 30 * 20) - 2 * math.pi * 25 + 2 * math.pi * 5 * 20
+        self.assertAlmostEqual(r["classes"]["totalAreaMm2"], area, delta=0.02 * area)
+        import meshio
+        m = meshio.read(os.path.join(out, "surfels.ply"))
+        n = m.points.shape[0]
+        nrm = [m.point_data[k] for k in ("nx", "ny", "nz")]
+        worst = 0.0
+        for i in range(0, n, 7):
+            # Uniform allowance: the displaced normal is the design normal; step back to the base.
+            b = [m.points[i][k] - 0.1 * nrm[k][i] for k in range(3)]
+            on_box = min(abs(b[0]), abs(b[0] - 40), abs(b[1]), abs(b[1] - 30), abs(b[2]), abs(b[2] - 20))
+            inside_box = -1e-3 <= b[0] <= 40.001 and -1e-3 <= b[1] <= 30.001 and -1e-3 <= b[2] <= 20.001
+            rho = math.hypot(b[0] - 20, b[1] - 15)
+            on_wall = abs(rho - 5)
+            self.assertTrue(inside_box, b)
+            if on_wall < 1e-3 and on_box > 1e-3:
+                # The hole wall's outward normal points into the hole, toward the axis.
+                self.assertLess(nrm[0][i] * (b[0] - 20) + nrm[1][i] * (b[1] - 15), 0)
+            else:
+                self.assertGreater(rho, 5 - 1e-3, "no surfel inside the hole")
+                worst = max(worst, on_box)
+        self.assertLess(worst, 1e-3)
+
+
+class BadInput(Workdir):
+    def expect_error(self, job, code, *needles):
+        res, out = self.model(job)
+        self.assertEqual(res.returncode, code, res.stderr)
+        for needle in needles:
+            self.assertIn(needle, res.stderr)
+        self.assertNotIn("internal error", res.stderr)
+        return res
+
+    def test_missing_job_file_exits_4_and_names_it(self):
+        res = run_cli("model", os.path.join(self.dir, "nope.json"), "--out", self.dir)
+        self.assertEqual(res.returncode, 4)
+        self.assertIn("nope.json", res.stderr)
+
+    def test_usage_error_exits_2(self):
+        self.assertEqual(run_cli("model").returncode, 2)
+        self.assertEqual(run_cli("frobnicate").returncode, 2)
+
+    def test_nan_control_point(self):
+        job = json.dumps(PLATE).replace('{"x": 100, "y": 0, "z": 0}', '{"x": "NaN", "y": 0, "z": 0}')
+        self.expect_error(job, 3, "workpiece.design.patches[0].controlPointsMm[1]", "not finite")
+
+    def test_knot_vector_of_the_wrong_length(self):
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["design"]["patches"][0]["knotsU"] = [0, 0, 0, 1, 1]
+        self.expect_error(job, 3, "workpiece.design.patches[0].knotsU", "has 5 knots")
+
+    def test_degenerate_patch(self):
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["design"]["patches"][0]["controlPointsMm"] = [{"x": 1, "y": 1, "z": 1}] * 4
+        self.expect_error(job, 3, "workpiece.design.patches[0]", "degenerate")
+
+    def test_non_positive_spacing(self):
+        for h in (0, -0.25):
+            job = json.loads(json.dumps(PLATE))
+            job["workpiece"]["sampling"]["spacingMm"] = h
+            self.expect_error(job, 3, "workpiece.sampling.spacingMm", "expected > 0")
+
+    def test_lower_above_upper(self):
+        job = json.loads(json.dumps(PLATE))
+        job["tolerance"] = {"lowerMm": 0.1, "upperMm": 0.02}
+        self.expect_error(job, 3, "tolerance", "lowerMm (0.1) is above upperMm (0.02)")
+
+    def test_unknown_field(self):
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["samplng"] = {}
+        self.expect_error(job, 3, "samplng")
+
+    def test_missing_stock_mesh(self):
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["stock"] = {"meshFile": "missing.stl"}
+        self.expect_error(job, 4, "workpiece.stock.meshFile", "missing.stl")
+
+    def test_empty_and_broken_meshes(self):
+        with open(os.path.join(self.dir, "empty.ply"), "w"):
+            pass
+        with open(os.path.join(self.dir, "broken.stl"), "wb") as f:
+            f.write(b"\0" * 80 + struct.pack("<I", 1000) + b"\1" * 100)  # truncated binary STL
+        for name in ("empty.ply", "broken.stl"):
+            job = json.loads(json.dumps(PLATE))
+            job["workpiece"]["stock"] = {"meshFile": name}
+            self.expect_error(job, 3, "workpiece.stock.meshFile", name)
+
+    def test_garbage_step_file(self):
+        with open(os.path.join(self.dir, "junk.step"), "w") as f:
+            f.write("this is not ISO-10303-21\n")
+        job = json.loads(json.dumps(PLATE))
+        job["workpiece"]["design"] = {"stepFile": "junk.step"}
+        self.expect_error(job, 3, "workpiece.design.stepFile", "junk.step")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--cli", required=True)
+    parser.add_argument("--step-fixture", required=True)
+    parser.add_argument("--source", required=True)
+    ARGS, rest = parser.parse_known_args()
+    result = unittest.main(argv=[sys.argv[0], "-v", *rest], exit=False).result
+    failed = len(result.failures) + len(result.errors)
+    print(f"{result.testsRun - failed} passed, {failed} failed")
+    sys.exit(1 if failed else 0)
