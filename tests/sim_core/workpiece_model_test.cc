@@ -5,6 +5,7 @@
 
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <cmath>
 #include <random>
 
@@ -340,6 +341,67 @@ TEST(WorkpieceModel, TrimmedFaceKeepsNoSampleOutsideItsTrim) {
   double area = 0;
   for (float a : m->area_mm2) area += a;
   EXPECT_NEAR(area, M_PI * 100, M_PI * 100 * 0.05);  // the grid cells that lie inside
+}
+
+// A 20 x 20 mm square plate with a round hole of radius 4 (test-only, exact Contains).
+class HolePatch final : public SurfacePatch {
+ public:
+  ParamBox Domain() const override { return {-10, 10, -10, 10}; }
+  void Evaluate(std::span<const Eigen::Vector2d> uv, std::span<SurfaceFrame> out) const override {
+    DiscPatch().Evaluate(uv, out);
+  }
+  bool IsTrimmed() const override { return true; }
+  bool Contains(double u, double v) const override {
+    ++calls;
+    return u * u + v * v >= 16.0;
+  }
+  std::vector<std::vector<Eigen::Vector2d>> BoundaryPolylines(double step) const override {
+    std::vector<std::vector<Eigen::Vector2d>> lines;
+    const Eigen::Vector2d c[5] = {{-10, -10}, {10, -10}, {10, 10}, {-10, 10}, {-10, -10}};
+    for (int k = 0; k < 4; ++k) lines.push_back({c[k], c[k + 1]});
+    const int n = static_cast<int>(std::ceil(2 * M_PI * 4 / step));
+    std::vector<Eigen::Vector2d> hole;
+    for (int k = 0; k <= n; ++k) {
+      hole.emplace_back(4 * std::cos(-2 * M_PI * k / n), 4 * std::sin(-2 * M_PI * k / n));
+    }
+    lines.push_back(hole);
+    return lines;
+  }
+  std::string Name() const override { return "holed plate"; }
+  mutable std::atomic<int> calls{0};
+};
+
+TEST(WorkpieceModel, KeepsExactlyTheGridSamplesOutsideAHole) {
+  const HolePatch plate;
+  const SurfacePatch* p = &plate;
+  const double h = 0.25;
+  const auto m = BuildWorkpieceModel(std::span(&p, 1), {h, 0.1}, Uniform(0.1));
+  // A flat, uniformly parametrised square: the arc-length grid is the uniform 81 x 81 grid.
+  ASSERT_EQ(m->patches[0].grid_nu, 81);
+  size_t expected = 0;
+  for (int j = 0; j < 81; ++j) {
+    for (int i = 0; i < 81; ++i) {
+      const double u = -10 + 20.0 * i / 80, v = -10 + 20.0 * j / 80;
+      expected += u * u + v * v >= 16.0;
+    }
+  }
+  EXPECT_EQ(m->grid_surfel_count, expected);
+  for (int j = 0; j < 81; ++j) {
+    for (int i = 0; i < 81; ++i) {
+      const double u = -10 + 20.0 * i / 80, v = -10 + 20.0 * j / 80;
+      if (u * u + v * v < 16.0) continue;
+      bool found = false;
+      for (size_t k = 0; k < m->grid_surfel_count && !found; ++k) {
+        found = (m->p_WB[k] - Eigen::Vector3f(u, v, 0)).norm() < 1e-4f;
+      }
+      if (!found) ADD_FAILURE() << "missing " << u << " " << v;
+    }
+  }
+  for (size_t i = 0; i < m->size(); ++i) {
+    EXPECT_GE(m->p_WB[i].head<2>().norm(), 4.0 - 1e-3) << "no surfel in the hole";
+  }
+  // The classifier is asked near the trim and once per run, not once per sample.
+  EXPECT_LT(plate.calls.load(), 81 * 81 / 3);
 }
 
 TEST(WorkpieceModel, RefusesASpacingThatWouldMakeTooManySurfels) {

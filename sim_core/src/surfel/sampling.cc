@@ -78,6 +78,59 @@ Eigen::Vector3f AnyPerpendicular(const Eigen::Vector3f& n) {
   return n.cross(a).normalized();
 }
 
+// Which samples of one grid row (parameter v, columns us) lie on a trimmed face. The face's own
+// Contains() decides, but it is asked only for samples next to a crossing of the row with the
+// trim polylines, and once per run of samples between crossings, not once per sample: an exact
+// classifier (OCCT's) costs microseconds a call. The polylines need not be closed or exact: a
+// sample one grid cell or more from every crossing shares the answer of its run.
+void ClassifyRow(const SurfacePatch& patch, const std::vector<std::vector<Eigen::Vector2d>>& lines,
+                 const std::vector<double>& us, double v, double v_shift, uint8_t* keep) {
+  // Crossings are found on a line a hair off the row (v_shift, far below a grid step), so that a
+  // row through a polyline vertex, or through the seam between two edges' end points, still
+  // sees the crossing there.
+  const double vc = v + v_shift;
+  thread_local std::vector<double> cross;
+  cross.clear();
+  for (const auto& line : lines) {
+    for (size_t t = 0; t + 1 < line.size(); ++t) {
+      const Eigen::Vector2d& a = line[t];
+      const Eigen::Vector2d& b = line[t + 1];
+      if ((a.y() <= vc) != (b.y() <= vc)) {
+        cross.push_back(a.x() + (vc - a.y()) * (b.x() - a.x()) / (b.y() - a.y()));
+      }
+    }
+  }
+  std::sort(cross.begin(), cross.end());
+  const size_t nu = us.size();
+  auto contains = [&](size_t i) -> uint8_t { return patch.Contains(us[i], v) ? 1 : 0; };
+  size_t i = 0, c = 0;
+  while (i < nu) {
+    // The run of samples up to the next crossing; samples next to a crossing are asked alone.
+    while (c < cross.size() && cross[c] < us[i]) ++c;
+    const double next = c < cross.size() ? cross[c] : INFINITY;
+    const double prev = c > 0 ? cross[c - 1] : -INFINITY;
+    size_t end = i;
+    while (end < nu && us[end] <= next) ++end;  // [i, end) lies between prev and next
+    thread_local std::vector<size_t> inner;
+    inner.clear();
+    for (size_t k = i; k < end; ++k) {
+      const bool near = us[std::min(k + 1, nu - 1)] >= next || us[k > 0 ? k - 1 : 0] <= prev;
+      if (near) {
+        keep[k] = contains(k);
+      } else {
+        inner.push_back(k);
+      }
+    }
+    if (!inner.empty()) {
+      // One answer for the run, checked at both of its ends: if they disagree a crossing was
+      // missed (an open polyline), and every sample of the run is asked.
+      const uint8_t first = contains(inner.front()), last = contains(inner.back());
+      for (size_t k : inner) keep[k] = first == last ? first : contains(k);
+    }
+    i = end;
+  }
+}
+
 struct PatchGrid {
   GridLines lines;
   size_t offset = 0;           // first index of this patch in the uncompacted grid arrays
@@ -200,6 +253,17 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const std::vector<double>& vs = grids[k].lines.vs;
     const size_t nu = us.size(), nv = vs.size(), off = grids[k].offset;
     const bool trimmed = patch.IsTrimmed();
+    if (trimmed) {
+      const auto trim = patch.BoundaryPolylines(std::min(e, h));
+      double min_dv = INFINITY;
+      for (size_t j = 1; j < nv; ++j) min_dv = std::min(min_dv, vs[j] - vs[j - 1]);
+      const double v_shift = 1.234567e-4 * min_dv;
+      tbb::parallel_for(tbb::blocked_range<size_t>(0, nv, 8), [&](const auto& r) {
+        for (size_t j = r.begin(); j < r.end(); ++j) {
+          ClassifyRow(patch, trim, us, vs[j], v_shift, keep.data() + off + nu * j);
+        }
+      });
+    }
     const size_t rows_per_task = std::max<size_t>(1, 4096 / nu);
     tbb::parallel_for(tbb::blocked_range<size_t>(0, nv, rows_per_task), [&](const auto& r) {
       // One buffer per worker thread, reused by all its tasks (no allocation per task).
@@ -211,10 +275,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
         for (size_t i = 0; i < nu; ++i) {
           const size_t g = off + i + nu * j;
           SurfaceFrame fr = f[i + nu * (j - r.begin())];
-          if (trimmed && !patch.Contains(us[i], vs[j])) {
-            keep[g] = 0;
-            continue;
-          }
+          if (!keep[g]) continue;  // outside the trim
           fr = RepairNormal(patch, box, us[i], vs[j], fr);
           if (fr.n.squaredNorm() == 0) {  // no normal anywhere near: cannot carry a surfel
             keep[g] = 0;
