@@ -73,12 +73,13 @@ void BM_BuildModel(benchmark::State& state) {
     stock.uniform_allowance_mm = 0.2;
   }
   size_t surfels = 0;
-  double sample_ms = 0, stock_ms = 0;
+  double sample_ms = 0, stock_ms = 0, bvh_ms = 0;
   for (auto _ : state) {
     auto model = BuildWorkpieceModel(std::span(&p, 1), {kSpacing, kSpacing / 2}, stock);
     surfels = model->size();
     sample_ms += model->timings.sample_ms;
     stock_ms += model->timings.stock_ms;
+    bvh_ms += model->timings.bvh_ms;
     benchmark::DoNotOptimize(model);
   }
   state.SetItemsProcessed(static_cast<int64_t>(surfels) * state.iterations());
@@ -86,6 +87,7 @@ void BM_BuildModel(benchmark::State& state) {
   state.counters["triangles"] = static_cast<double>(stock_mesh.triangles.size());
   state.counters["sample_ms"] = sample_ms / state.iterations();
   state.counters["stock_ms"] = stock_ms / state.iterations();
+  state.counters["bvh_ms"] = bvh_ms / state.iterations();
 }
 BENCHMARK(BM_BuildModel)
     ->Arg(0)

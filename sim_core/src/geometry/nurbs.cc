@@ -299,16 +299,44 @@ void NurbsPatch::Evaluate(std::span<const Eigen::Vector2d> uv, std::span<Surface
 
 void NurbsPatch::EvaluateGrid(std::span<const double> us, std::span<const double> vs,
                               std::span<SurfaceFrame> out) const {
-  // The basis functions of each grid line are computed once, not once per point.
+  // Row by row: contract the homogeneous control net with the v basis (and its derivative) once
+  // per row, leaving two 4D control polygons in u; each point then costs 3 (p+1) 4D multiply-adds
+  // instead of (p+1)(q+1) times that.
+  const int p = s_.degree_u, q = s_.degree_v, nu_ctrl = s_.count_u;
   std::vector<Basis> bus(us.size());
   for (size_t i = 0; i < us.size(); ++i) {
     bus[i] = MakeBasis(s_.count_u, s_.degree_u, s_.knots_u, us[i], 1);
   }
+  std::vector<Eigen::Vector4d> c(nu_ctrl), dc(nu_ctrl);  // (xw, yw, zw, w) contracted in v
   for (size_t j = 0; j < vs.size(); ++j) {
     const Basis bv = MakeBasis(s_.count_v, s_.degree_v, s_.knots_v, vs[j], 1);
+    for (int k = 0; k < nu_ctrl; ++k) {
+      Eigen::Vector4d a = Eigen::Vector4d::Zero(), b = Eigen::Vector4d::Zero();
+      for (int jj = 0; jj <= q; ++jj) {
+        const int idx = k + nu_ctrl * (bv.span - q + jj);
+        const double w = Weight(s_, idx);
+        const Eigen::Vector4d pw(s_.control_points[idx].x() * w, s_.control_points[idx].y() * w,
+                                 s_.control_points[idx].z() * w, w);
+        a += bv.d[0][jj] * pw;
+        b += bv.d[1][jj] * pw;
+      }
+      c[k] = a;
+      dc[k] = b;
+    }
     for (size_t i = 0; i < us.size(); ++i) {
+      const Basis& bu = bus[i];
+      Eigen::Vector4d s = Eigen::Vector4d::Zero(), su = Eigen::Vector4d::Zero(),
+                      sv = Eigen::Vector4d::Zero();
+      for (int ii = 0; ii <= p; ++ii) {
+        const int k = bu.span - p + ii;
+        s += bu.d[0][ii] * c[k];
+        su += bu.d[1][ii] * c[k];
+        sv += bu.d[0][ii] * dc[k];
+      }
       Eigen::Vector3d skl[3][3];
-      RationalDerivatives(s_, bus[i], bv, 1, skl);
+      skl[0][0] = s.head<3>() / s.w();
+      skl[1][0] = (su.head<3>() - su.w() * skl[0][0]) / s.w();
+      skl[0][1] = (sv.head<3>() - sv.w() * skl[0][0]) / s.w();
       out[i + us.size() * j] = FrameFrom(s_, skl);
     }
   }

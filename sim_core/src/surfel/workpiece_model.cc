@@ -56,6 +56,7 @@ std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
       ThrowInvalid("stock.maxAllowanceMm", "is " + Str(stock.max_allowance_mm) + ", expected > 0");
     }
     const internal::StockCaster caster(*stock.mesh);
+    model->timings.bvh_ms = MsSince(t0);
     model->no_hit_count = caster.Cast(model->p_WB, model->n_W,
                                       static_cast<float>(stock.max_allowance_mm), model->d0_mm);
   }

@@ -51,7 +51,9 @@ struct PatchInfo {
 };
 
 struct BuildTimings {
-  double sample_ms = 0, stock_ms = 0, normals_ms = 0;
+  double sample_ms = 0;  // grids, trimming, boundary re-sampling, neighbours
+  double stock_ms = 0;   // the stock displacement, BVH build included
+  double bvh_ms = 0;     // of which the BVH build
 };
 
 class WorkpieceModel {
