@@ -27,6 +27,7 @@
 #include <Message.hxx>
 #include <Message_Messenger.hxx>
 #include <Message_PrinterOStream.hxx>
+#include <STEPControl_Controller.hxx>
 #include <STEPControl_Writer.hxx>
 #include <TColStd_Array1OfInteger.hxx>
 #include <TColStd_Array1OfReal.hxx>
@@ -716,6 +717,9 @@ TEST(StepImport, ClassifiesIdenticallyFromConcurrentThreads) {
 
 TEST(StepImport, ReturnsMillimetresWhateverTheFileAndSessionUnits) {
   const fs::path path = TempPath("inch");
+  // The STEP statics exist only once the STEP session is initialised; this test must not rely
+  // on an earlier test (ctest runs each test in its own process) to have done it.
+  STEPControl_Controller::Init();
   Interface_Static::SetCVal("write.step.unit", "INCH");
   WriteStep(Cylinder(), path);
   Interface_Static::SetCVal("write.step.unit", "MM");

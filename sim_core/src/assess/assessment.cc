@@ -5,14 +5,15 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 
 namespace surfgrind::sim {
 namespace {
 
-// Partial sums of one block. Per-element work is branch-free float arithmetic so that it
-// vectorises (omp simd: -fopenmp-simd, no OpenMP runtime); blocks are short enough that float
-// partial sums lose nothing that matters (they are added up in double).
+// Partial sums of one block. Per-element work is branch-free float arithmetic in independent
+// lanes so that it vectorises; blocks are short and sums are taken relative to a reference, so
+// float partial sums lose nothing that matters (they are added up in double).
 struct Partial {
   double sum = 0, sum_sq = 0;
   float min = std::numeric_limits<float>::infinity();
@@ -48,46 +49,90 @@ __attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const flo
       break;
     }
   }
-  float s = 0, s2 = 0, mn = INFINITY, mx = -INFINITY;
-  float a_under = 0, a_gouge = 0, a_nan = 0, a_all = 0;
-  float c_under = 0, c_gouge = 0, c_nan = 0;  // exact: a block has far fewer than 2^24 values
-#pragma omp simd reduction(+ : s, s2, a_under, a_gouge, a_nan, a_all, c_under, c_gouge, c_nan) \
-    reduction(min : mn) reduction(max : mx)
-  for (size_t k = 0; k < n; ++k) {
-    const float x = d[k];
-    const float under = x > hi ? 1.0f : 0.0f;  // comparisons with NaN are false
-    const float gouge = x < lo ? 1.0f : 0.0f;
-    const float nan = x == x ? 0.0f : 1.0f;
-    const float v = x == x ? x - ref : 0.0f;
+  // Eight lanes in GCC vector types (one AVX2 register, two SSE ones): each lane adds only to
+  // itself, so nothing is reassociated and no -ffast-math is needed.
+  typedef float V __attribute__((vector_size(32)));
+  typedef int32_t Vi __attribute__((vector_size(32)));
+  constexpr size_t kLanes = 8;
+  const V ref_v = V{} + ref, hi_v = V{} + hi, lo_v = V{} + lo;
+  const V inf_v = V{} + INFINITY, ninf_v = V{} - INFINITY;
+  V s = {}, s2 = {}, a_under = {}, a_gouge = {}, a_nan = {}, a_all = {};
+  V mn_v = inf_v, mx_v = ninf_v;
+  Vi c_under_v = {}, c_gouge_v = {}, c_nan_v = {};
+  size_t k = 0;
+  for (; k + kLanes <= n; k += kLanes) {
+    V x, area;
+    std::memcpy(&x, d + k, sizeof x);
+    std::memcpy(&area, a + k, sizeof area);
+    const Vi valid = x == x;     // all ones where x is not NaN
+    const Vi under = x > hi_v;   // comparisons with NaN are false
+    const Vi gouge = x < lo_v;
+    const V v = reinterpret_cast<V>(reinterpret_cast<Vi>(x - ref_v) & valid);
     s += v;
     s2 += v * v;
-    mn = std::min(mn, x == x ? x : INFINITY);
-    mx = std::max(mx, x == x ? x : -INFINITY);
-    a_under += under * a[k];
-    a_gouge += gouge * a[k];
-    a_nan += nan * a[k];
-    a_all += a[k];
-    c_under += under;
-    c_gouge += gouge;
-    c_nan += nan;
+    const V xmin = valid ? x : inf_v, xmax = valid ? x : ninf_v;
+    mn_v = xmin < mn_v ? xmin : mn_v;
+    mx_v = xmax > mx_v ? xmax : mx_v;
+    a_under += reinterpret_cast<V>(reinterpret_cast<Vi>(area) & under);
+    a_gouge += reinterpret_cast<V>(reinterpret_cast<Vi>(area) & gouge);
+    a_nan += reinterpret_cast<V>(reinterpret_cast<Vi>(area) & ~valid);
+    a_all += area;
+    c_under_v -= under;  // true is -1
+    c_gouge_v -= gouge;
+    c_nan_v -= ~valid;
   }
-  out.min = std::min(out.min, mn);
-  out.max = std::max(out.max, mx);
-  const uint64_t n_under = static_cast<uint64_t>(c_under), n_gouge = static_cast<uint64_t>(c_gouge),
-                 n_nan = static_cast<uint64_t>(c_nan);
+  float mn = INFINITY, mx = -INFINITY;
+  double sum_s = 0, sum_s2 = 0, area_under = 0, area_gouge = 0, area_nan = 0, area_all = 0;
+  uint64_t n_under = 0, n_gouge = 0, n_nan = 0;
+  for (size_t j = 0; j < kLanes; ++j) {
+    mn = std::min(mn, mn_v[j]);
+    mx = std::max(mx, mx_v[j]);
+    sum_s += s[j];
+    sum_s2 += s2[j];
+    area_under += a_under[j];
+    area_gouge += a_gouge[j];
+    area_nan += a_nan[j];
+    area_all += a_all[j];
+    n_under += static_cast<uint32_t>(c_under_v[j]);
+    n_gouge += static_cast<uint32_t>(c_gouge_v[j]);
+    n_nan += static_cast<uint32_t>(c_nan_v[j]);
+  }
+  for (; k < n; ++k) {  // the tail, one by one
+    const float x = d[k];
+    const bool valid = x == x;
+    if (valid) {
+      mn = std::min(mn, x);
+      mx = std::max(mx, x);
+      sum_s += x - ref;
+      sum_s2 += static_cast<double>(x - ref) * (x - ref);
+    }
+    area_all += a[k];
+    if (!valid) {
+      ++n_nan;
+      area_nan += a[k];
+    } else if (x > hi) {
+      ++n_under;
+      area_under += a[k];
+    } else if (x < lo) {
+      ++n_gouge;
+      area_gouge += a[k];
+    }
+  }
   const uint64_t ok = n - n_under - n_gouge - n_nan;
   const double valid_n = static_cast<double>(n - n_nan);
-  out.sum += s + valid_n * ref;
-  out.sum_sq += s2 + 2.0 * ref * static_cast<double>(s) + valid_n * ref * ref;
+  out.sum += sum_s + valid_n * ref;
+  out.sum_sq += sum_s2 + 2.0 * ref * sum_s + valid_n * ref * ref;
+  out.min = std::min(out.min, mn);
+  out.max = std::max(out.max, mx);
 
   out.count[static_cast<int>(ErrorClass::kOk)] += ok;
   out.count[static_cast<int>(ErrorClass::kUndercut)] += n_under;
   out.count[static_cast<int>(ErrorClass::kGouge)] += n_gouge;
   out.count[static_cast<int>(ErrorClass::kNoStock)] += n_nan;
-  out.area[static_cast<int>(ErrorClass::kOk)] += a_all - a_under - a_gouge - a_nan;
-  out.area[static_cast<int>(ErrorClass::kUndercut)] += a_under;
-  out.area[static_cast<int>(ErrorClass::kGouge)] += a_gouge;
-  out.area[static_cast<int>(ErrorClass::kNoStock)] += a_nan;
+  out.area[static_cast<int>(ErrorClass::kOk)] += area_all - area_under - area_gouge - area_nan;
+  out.area[static_cast<int>(ErrorClass::kUndercut)] += area_under;
+  out.area[static_cast<int>(ErrorClass::kGouge)] += area_gouge;
+  out.area[static_cast<int>(ErrorClass::kNoStock)] += area_nan;
 }
 
 }  // namespace
