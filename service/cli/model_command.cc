@@ -35,6 +35,9 @@ void PrintSummary(const std::string& out_dir, const service::WorkpieceInputs& in
               static_cast<unsigned long long>(r.grid_surfel_count()),
               static_cast<unsigned long long>(r.boundary_surfel_count()),
               static_cast<unsigned long long>(r.no_hit_count()));
+  for (const std::string& skipped : r.skipped_patches()) {
+    std::printf("  skipped    %s\n", skipped.c_str());
+  }
   std::printf("  tolerance  [%+.4f, %+.4f] mm\n", r.lower_mm(), r.upper_mm());
   if (r.has_error()) {
     std::printf("  error      min %+.4f  max %+.4f  mean %+.4f  rms %.4f mm\n", r.error().min_mm(),

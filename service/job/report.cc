@@ -40,6 +40,7 @@ v1::ModelReport MakeModelReport(const sim::WorkpieceModel& model, const sim::Ass
   hist->set_max_mm(h.max_mm);
   hist->set_bin_width_mm(h.bin_width_mm);
   for (uint64_t n : h.counts) hist->add_counts(n);
+  for (const std::string& skipped : model.skipped_patches) r.add_skipped_patches(skipped);
   r.set_hot_bytes_per_surfel(sim::kHotBytesPerSurfel);
   r.set_total_bytes_per_surfel(sim::kTotalBytesPerSurfel);
   return r;

@@ -16,8 +16,8 @@ namespace surfgrind::sim {
 namespace {
 
 std::filesystem::path TempDir(const std::string& name) {
-  auto dir = std::filesystem::temp_directory_path() / ("surfgrind_" + name + "_" +
-                                                       std::to_string(::getpid()));
+  auto dir = std::filesystem::temp_directory_path() /
+             ("surfgrind_" + name + "_" + std::to_string(::getpid()));
   std::filesystem::create_directories(dir);
   return dir;
 }
@@ -42,8 +42,9 @@ TEST(PlyWriter, WritesDisplacedPointsNormalsDisplacementClassAndColour) {
   }
   EXPECT_NE(header.find("format binary_little_endian 1.0"), std::string::npos);
   EXPECT_NE(header.find("element vertex 4\n"), std::string::npos);
-  const char* props[] = {"float x", "float y", "float z", "float nx", "float ny", "float nz",
-                         "float d", "uchar cls", "uchar red", "uchar green", "uchar blue"};
+  const char* props[] = {"float x",   "float y",     "float z",   "float nx",
+                         "float ny",  "float nz",    "float d",   "uchar cls",
+                         "uchar red", "uchar green", "uchar blue"};
   size_t at = 0;
   for (const char* p : props) {  // in this order
     const size_t k = header.find(std::string("property ") + p + "\n", at);

@@ -404,6 +404,37 @@ TEST(WorkpieceModel, KeepsExactlyTheGridSamplesOutsideAHole) {
   EXPECT_LT(plate.calls.load(), 81 * 81 / 3);
 }
 
+// A patch whose every point is the same: a sliver face as CAD exports sometimes hold.
+class PointPatch final : public SurfacePatch {
+ public:
+  ParamBox Domain() const override { return {0, 1, 0, 1}; }
+  void Evaluate(std::span<const Eigen::Vector2d> uv, std::span<SurfaceFrame> out) const override {
+    for (size_t k = 0; k < uv.size(); ++k) out[k] = SurfaceFrame{};
+  }
+  std::vector<std::vector<Eigen::Vector2d>> BoundaryPolylines(double) const override { return {}; }
+  std::string Name() const override { return "face 7 (sliver)"; }
+};
+
+TEST(WorkpieceModel, LeavesOutAndReportsAPatchWithoutArea) {
+  const NurbsPatch plate(testing::Plate(10, 10), "patches[0]");
+  const PointPatch sliver;
+  const SurfacePatch* both[] = {&plate, &sliver};
+  const auto m = BuildWorkpieceModel(both, {1.0, 0.5}, Uniform(0.1));
+  ASSERT_EQ(m->skipped_patches.size(), 1u);
+  EXPECT_NE(m->skipped_patches[0].find("face 7 (sliver): is degenerate"), std::string::npos)
+      << m->skipped_patches[0];
+  EXPECT_EQ(m->patches[1].grid_count, 0u);
+  EXPECT_EQ(m->grid_surfel_count, 11u * 11u);
+  const SurfacePatch* only[] = {&sliver};
+  try {
+    BuildWorkpieceModel(only, {1.0, 0.5}, Uniform(0.1));
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_EQ(e.where(), "design");
+    EXPECT_NE(e.reason().find("has no patch that can be sampled"), std::string::npos);
+  }
+}
+
 TEST(WorkpieceModel, RefusesASpacingThatWouldMakeTooManySurfels) {
   const NurbsPatch patch(testing::Plate(), "patches[0]");
   const SurfacePatch* p = &patch;

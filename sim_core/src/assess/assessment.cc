@@ -64,8 +64,8 @@ __attribute__((target_clones("avx2", "default"))) void AccumulateBlock(const flo
     V x, area;
     std::memcpy(&x, d + k, sizeof x);
     std::memcpy(&area, a + k, sizeof area);
-    const Vi valid = x == x;     // all ones where x is not NaN
-    const Vi under = x > hi_v;   // comparisons with NaN are false
+    const Vi valid = x == x;    // all ones where x is not NaN
+    const Vi under = x > hi_v;  // comparisons with NaN are false
     const Vi gouge = x < lo_v;
     const V v = reinterpret_cast<V>(reinterpret_cast<Vi>(x - ref_v) & valid);
     s += v;

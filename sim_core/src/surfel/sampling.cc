@@ -225,7 +225,16 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
   std::vector<PatchGrid> grids(patches.size());
   size_t total = 0;
   for (size_t k = 0; k < patches.size(); ++k) {
-    grids[k].lines = PlanGridLines(*patches[k], h);
+    try {
+      grids[k].lines = PlanGridLines(*patches[k], h);
+    } catch (const Error& err) {
+      // A face without area or with a broken parametrisation (slivers in CAD exports) is left
+      // out and reported, rather than failing the whole workpiece. Inline NURBS patches were
+      // validated before; size limits still fail.
+      if (err.code() != ErrorCode::kInvalidArgument) throw;
+      m.skipped_patches.push_back(err.what());
+      grids[k].lines = {};
+    }
     grids[k].offset = total;
     total += grids[k].lines.us.size() * grids[k].lines.vs.size();
     if (total > max_surfels) {
@@ -252,6 +261,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const std::vector<double>& us = grids[k].lines.us;
     const std::vector<double>& vs = grids[k].lines.vs;
     const size_t nu = us.size(), nv = vs.size(), off = grids[k].offset;
+    if (nu == 0) continue;  // skipped
     const bool trimmed = patch.IsTrimmed();
     if (trimmed) {
       const auto trim = patch.BoundaryPolylines(std::min(e, h));
@@ -299,6 +309,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const size_t nu = pg.lines.us.size(), nv = pg.lines.vs.size(), off = pg.offset;
     pg.to_id.assign(nu * nv, -1);
     pg.pole.assign(nu * nv, 0);
+    if (nu == 0) continue;  // skipped
     std::vector<int64_t> alias(nu * nv);
     for (size_t g = 0; g < nu * nv; ++g) alias[g] = static_cast<int64_t>(g);
     auto collapse = [&](auto index, size_t count) {  // index(t) -> grid index along the line
@@ -358,6 +369,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const PatchGrid& pg = grids[k];
     const int64_t nu = static_cast<int64_t>(pg.lines.us.size());
     const int64_t nv = static_cast<int64_t>(pg.lines.vs.size());
+    if (nu == 0) continue;  // skipped
     auto id_at = [&](int64_t i, int64_t j) -> int32_t {
       if (i < 0 || j < 0 || i >= nu || j >= nv) return -1;
       return pg.to_id[i + nu * j];
@@ -404,6 +416,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const int64_t nu = static_cast<int64_t>(us.size()), nv = static_cast<int64_t>(vs.size());
     const ParamBox box = patch.Domain();
     m.patches[k].boundary_first = static_cast<uint32_t>(m.size());
+    if (nu == 0) continue;  // skipped
     for (const std::vector<Eigen::Vector2d>& line : patch.BoundaryPolylines(e)) {
       if (line.size() < 2) continue;
       std::vector<SurfaceFrame> lf(line.size());

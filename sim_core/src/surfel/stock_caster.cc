@@ -118,8 +118,8 @@ size_t StockCaster::Cast(std::span<const Eigen::Vector3f> p, std::span<const Eig
         // origins moved sideways by a hair (far below any tolerance) before calling the +n side
         // empty.
         for (int retry = 0; up[k] < 0 && retry < 2; ++retry) {
-          const Eigen::Vector3f a = std::abs(n[i].x()) < 0.6f ? Eigen::Vector3f::UnitX()
-                                                              : Eigen::Vector3f::UnitY();
+          const Eigen::Vector3f a =
+              std::abs(n[i].x()) < 0.6f ? Eigen::Vector3f::UnitX() : Eigen::Vector3f::UnitY();
           Eigen::Vector3f side = n[i].cross(a).normalized();
           if (retry == 1) side = n[i].cross(side);
           RTCRayHit one;

@@ -38,6 +38,12 @@ std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
   auto model = std::make_shared<WorkpieceModel>();
   auto t0 = std::chrono::steady_clock::now();
   internal::SamplePatches(patches, sampling, options.max_surfels, *model);
+  if (model->size() == 0) {
+    ThrowInvalid("design", model->skipped_patches.empty()
+                               ? "has no surface to sample"
+                               : "has no patch that can be sampled; the first: " +
+                                     model->skipped_patches.front());
+  }
   model->timings.sample_ms = MsSince(t0);
 
   t0 = std::chrono::steady_clock::now();

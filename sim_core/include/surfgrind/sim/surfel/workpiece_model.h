@@ -82,6 +82,9 @@ class WorkpieceModel {
   std::vector<uint32_t> extra_dependents;
 
   std::vector<PatchInfo> patches;
+  // Patches left out because they cannot be sampled (no area, a broken parametrisation), each
+  // with the reason; typically sliver faces of a CAD export. They have no surfels.
+  std::vector<std::string> skipped_patches;
   size_t grid_surfel_count = 0;  // ids [0, grid_surfel_count) are grid surfels
   size_t no_hit_count = 0;       // surfels with no stock within max_allowance_mm
   BuildTimings timings;
