@@ -2,3 +2,6 @@
 add_executable(model_bench model_bench.cc)
 target_link_libraries(model_bench PRIVATE surfgrind::sim_core benchmark::benchmark surfgrind_warnings)
 target_include_directories(model_bench PRIVATE ${PROJECT_SOURCE_DIR}/tests)
+
+add_executable(contact_bench contact_bench.cc)
+target_link_libraries(contact_bench PRIVATE surfgrind::sim_core benchmark::benchmark surfgrind_warnings)

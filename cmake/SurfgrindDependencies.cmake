@@ -7,6 +7,8 @@ find_package(TBB REQUIRED)
 find_package(PNG REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 find_package(Threads REQUIRED)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(FFTW3 REQUIRED IMPORTED_TARGET fftw3)
 
 # OpenCASCADE: Debian's OpenCASCADEConfig.cmake refuses to load unless the OCAF and visualization
 # -dev packages are installed too (its DataExchange targets reference them), although reading STEP

@@ -10,7 +10,7 @@ packages=(
   build-essential cmake ninja-build pkg-config clang-format
   # libraries
   libeigen3-dev libspdlog-dev libfmt-dev libprotobuf-dev protobuf-compiler libembree-dev
-  libtbb-dev libpng-dev libcli11-dev
+  libtbb-dev libpng-dev libcli11-dev libfftw3-dev
   libocct-foundation-dev libocct-modeling-data-dev libocct-modeling-algorithms-dev
   libocct-data-exchange-dev
   # tests and benchmarks

@@ -14,11 +14,13 @@ add_library(surfgrind_sim_core STATIC
   src/io/error_colors.cc
   src/io/error_map.cc
   src/io/ply_writer.cc
+  src/contact/contact_solver.cc
+  src/path/pose.cc
 )
 add_library(surfgrind::sim_core ALIAS surfgrind_sim_core)
 target_include_directories(surfgrind_sim_core PUBLIC include PRIVATE src)
 target_link_libraries(surfgrind_sim_core
   PUBLIC Eigen3::Eigen
-  PRIVATE surfgrind::occt embree TBB::tbb PNG::PNG spdlog::spdlog Threads::Threads surfgrind_warnings)
+  PRIVATE surfgrind::occt embree TBB::tbb PNG::PNG PkgConfig::FFTW3 spdlog::spdlog Threads::Threads surfgrind_warnings)
 # omp simd pragmas vectorise the O(n) reductions without the OpenMP runtime.
 target_compile_options(surfgrind_sim_core PRIVATE -fopenmp-simd)

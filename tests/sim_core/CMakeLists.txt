@@ -6,3 +6,5 @@ surfgrind_add_test(workpiece_model_test SOURCES workpiece_model_test.cc LIBS ${S
 surfgrind_add_test(assessment_test SOURCES assessment_test.cc LIBS ${SIM_TEST_LIBS})
 surfgrind_add_test(ply_writer_test SOURCES ply_writer_test.cc LIBS ${SIM_TEST_LIBS})
 surfgrind_add_test(error_map_test SOURCES error_map_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(contact_solver_test SOURCES contact_solver_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(pose_test SOURCES pose_test.cc LIBS ${SIM_TEST_LIBS})

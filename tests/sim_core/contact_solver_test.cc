@@ -1,0 +1,3 @@
+// Placeholder until the tests land.
+#include <gtest/gtest.h>
+TEST(Placeholder, Builds) { SUCCEED(); }
