@@ -1,12 +1,12 @@
 # surfgrind::job — the one conversion module from the proto job format to sim_core's plain types,
 # shared by the CLI and (from the daemon issue on) the daemon.
-add_library(surfgrind_job STATIC job/job_file.cc job/from_proto.cc job/report.cc)
+add_library(surfgrind_job STATIC job/job_file.cc job/from_proto.cc job/report.cc job/process.cc)
 add_library(surfgrind::job ALIAS surfgrind_job)
 target_include_directories(surfgrind_job PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(surfgrind_job PUBLIC surfgrind::proto surfgrind::sim_core
                                      PRIVATE surfgrind_warnings)
 
 # The CLI `surfgrind`.
-add_executable(surfgrind cli/main.cc cli/model_command.cc)
+add_executable(surfgrind cli/main.cc cli/model_command.cc cli/simulate_command.cc)
 target_include_directories(surfgrind PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(surfgrind PRIVATE surfgrind::job CLI11::CLI11 spdlog::spdlog surfgrind_warnings)

@@ -16,6 +16,8 @@ add_library(surfgrind_sim_core STATIC
   src/io/ply_writer.cc
   src/contact/contact_solver.cc
   src/path/pose.cc
+  src/process/surfel_index.cc
+  src/process/simulation.cc
 )
 add_library(surfgrind::sim_core ALIAS surfgrind_sim_core)
 target_include_directories(surfgrind_sim_core PUBLIC include PRIVATE src)

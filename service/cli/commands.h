@@ -3,6 +3,7 @@
 
 #include <CLI/CLI.hpp>
 #include <string>
+#include <vector>
 
 namespace surfgrind::cli {
 
@@ -18,5 +19,19 @@ struct ModelOptions {
 // surfels.ply and error_map.png into DIR. Returns the process exit code.
 void AddModelCommand(CLI::App& app, ModelOptions& options);
 int RunModel(const ModelOptions& options);
+
+struct SimulateOptions {
+  std::string job_path;
+  std::string out_dir;
+  std::vector<int> trace;    // contact points (after densification) to trace
+  int snapshot_every = 0;    // error-map snapshots every N points (0: none)
+  int progress_every = 100;  // online assessment every N points
+  bool json = false;
+  bool quiet = false;
+};
+
+// `surfgrind simulate JOB.json --out DIR [--trace K,...] [--snapshot-every N]`.
+void AddSimulateCommand(CLI::App& app, SimulateOptions& options);
+int RunSimulate(const SimulateOptions& options);
 
 }  // namespace surfgrind::cli

@@ -22,6 +22,8 @@ int main(int argc, char** argv) {
   app.add_flag("-v,--verbose", verbose, "Log each step and its timing on stderr");
   cli::ModelOptions model;
   cli::AddModelCommand(app, model);
+  cli::SimulateOptions simulate;
+  cli::AddSimulateCommand(app, simulate);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -31,6 +33,7 @@ int main(int argc, char** argv) {
   spdlog::set_level(verbose ? spdlog::level::info : spdlog::level::warn);
   try {
     if (app.got_subcommand("model")) return cli::RunModel(model);
+    if (app.got_subcommand("simulate")) return cli::RunSimulate(simulate);
   } catch (const Error& e) {
     std::cerr << "surfgrind: error: " << e.what() << " [" << ErrorCodeName(e.code()) << "]\n";
     return service::ExitCodeFor(e.code());

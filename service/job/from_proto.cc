@@ -154,4 +154,20 @@ sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& fie
   return {t.lower_mm(), t.upper_mm()};
 }
 
+std::vector<uint8_t> TolerancedPatches(const v1::Job& job, size_t patch_count,
+                                       const std::string& field) {
+  const auto& ids = job.tolerance().patch_ids();
+  std::vector<uint8_t> on(patch_count, ids.empty() ? 1 : 0);
+  for (int k = 0; k < ids.size(); ++k) {
+    if (ids[k] >= patch_count) {
+      ThrowInvalid(field + ".patchIds[" + std::to_string(k) + "]",
+                   "is " + std::to_string(ids[k]) + ", but the design has " +
+                       std::to_string(patch_count) + " patches (ids 0 to " +
+                       std::to_string(patch_count - 1) + ")");
+    }
+    on[ids[k]] = 1;
+  }
+  return on;
+}
+
 }  // namespace surfgrind::service

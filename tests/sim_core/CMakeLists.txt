@@ -8,3 +8,4 @@ surfgrind_add_test(ply_writer_test SOURCES ply_writer_test.cc LIBS ${SIM_TEST_LI
 surfgrind_add_test(error_map_test SOURCES error_map_test.cc LIBS ${SIM_TEST_LIBS})
 surfgrind_add_test(contact_solver_test SOURCES contact_solver_test.cc LIBS ${SIM_TEST_LIBS})
 surfgrind_add_test(pose_test SOURCES pose_test.cc LIBS ${SIM_TEST_LIBS})
+surfgrind_add_test(process_test SOURCES process_test.cc LIBS ${SIM_TEST_LIBS})

@@ -50,4 +50,9 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
 // Validates the tolerance band: present, finite, lower <= upper.
 sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& field = "tolerance");
 
+// Which patches the band applies to: one flag per patch (all when tolerance.patchIds is empty).
+// An id that names no patch is an error naming it.
+std::vector<uint8_t> TolerancedPatches(const v1::Job& job, size_t patch_count,
+                                       const std::string& field = "tolerance");
+
 }  // namespace surfgrind::service

@@ -1,0 +1,144 @@
+// The belt-grinding process on a surfel model: for each contact point, localise the surfels under
+// the wheel, grid their penetration onto the contact mesh, solve the elastic wheel, turn pressure
+// into removal by Hammann's local model, and lower the surfels (docs/PROCESS.md).
+#pragma once
+
+#include <Eigen/Core>
+#include <functional>
+#include <memory>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "surfgrind/sim/assess/assessment.h"
+#include "surfgrind/sim/contact/contact_solver.h"
+#include "surfgrind/sim/path/pose.h"
+#include "surfgrind/sim/process/surfel_index.h"
+#include "surfgrind/sim/surfel/surfel_state.h"
+
+namespace surfgrind::sim {
+
+enum class Gridding { kShepard, kKriging };
+
+struct ProcessSpec {
+  double removal_coefficient_mm2_per_n = 2.5e-5;  // C_A
+  double grit_factor = 1.0;                       // K_A
+  double belt_speed_mm_s = 20000.0;               // V_b (users give m/s; converted at the edge)
+  double pressure_exponent = 1.0;                 // alpha in f(p) = p^alpha, p in MPa
+  double wear_volume_mm3 = INFINITY;              // k_t = exp(-V/wear_volume - t/wear_time)
+  double wear_time_s = INFINITY;
+  Gridding gridding = Gridding::kShepard;
+  double kriging_nugget_mm2 = 0.0;
+  double kriging_slope_mm = 1e-4;
+  int grid_nx = 64, grid_ny = 64;
+  double half_length_mm = 0;      // 0: sqrt(2 R * 0.5 mm)
+  double contact_depth_mm = 2.0;  // surfels down to this far below the contact plane are found
+};
+
+// What one contact point did.
+struct ContactPointResult {
+  double force_n = 0;
+  double approach_mm = 0;
+  double max_pressure_mpa = 0;
+  double removed_mm3 = 0;  // volume removed here (surfel area times their lowering)
+  int surfels = 0;         // surfels under the wheel
+  int contact_cells = 0;
+  int iterations = 0;
+  bool converged = true;
+  bool no_contact = false;    // the wheel touched nothing
+  int collision_surfels = 0;  // workpiece inside the wheel body off its face (edges, sides)
+};
+
+// A numeric or process problem, counted, with the contact point where it happened.
+struct SimulationWarning {
+  int contact_point = 0;
+  std::string what;
+};
+
+// The contact grid of one traced point: penetration, pressure and removal per cell.
+struct ContactTrace {
+  ContactGrid grid;
+  std::vector<float> penetration_mm, pressure_mpa, removal_mm;
+  std::vector<uint8_t> mask;
+};
+
+struct StepOptions {
+  bool trace = false;  // fill the trace of this point
+};
+
+// Grids scattered points (x, y, z in the contact frame; z the height above the contact plane)
+// onto the contact grid: Shepard's inverse-distance weighting (power 2) over the points within
+// radius_mm of each cell centre, or ordinary kriging with a linear variogram over the 12 nearest
+// of them. A cell with no point within the radius is masked (mask 0, height 0): never
+// extrapolated. IDW is a convex combination, so it never creates a peak the data lack.
+struct GriddingParams {
+  Gridding method = Gridding::kShepard;
+  double radius_mm = 1.0;
+  double kriging_nugget_mm2 = 0.0;
+  double kriging_slope_mm = 1e-4;
+};
+struct GriddingScratch {
+  std::vector<uint32_t> cell_start, cell_ids, cursor;
+};
+void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& grid,
+                const GriddingParams& params, GriddingScratch& scratch, std::span<float> height_mm,
+                std::span<uint8_t> mask);
+
+// The simulation of a program on one surfel state. Everything a step needs is allocated here.
+class ProcessSimulation {
+ public:
+  ProcessSimulation(const WorkpieceModel& model, SurfelState& state, const WheelSpec& wheel,
+                    const ProcessSpec& process);
+  ~ProcessSimulation();
+
+  // Simulates one contact point. Allocates nothing once the buffers have grown to the largest
+  // contact seen (the first steps may grow them).
+  ContactPointResult Step(const ContactPoint& cp, int index, const StepOptions& options = {});
+
+  const ContactTrace& last_trace() const { return trace_; }
+  double removed_volume_mm3() const { return removed_mm3_; }
+  double grinding_time_s() const { return time_s_; }
+  double belt_factor() const;  // k_t now
+  const SurfelIndex& index() const { return index_; }
+  // For each surfel, the first and last contact point that lowered it (-1: never).
+  const std::vector<int32_t>& first_touch() const { return first_touch_; }
+  const std::vector<int32_t>& last_touch() const { return last_touch_; }
+
+ private:
+  const WorkpieceModel& model_;
+  SurfelState& state_;
+  WheelSpec wheel_;
+  ProcessSpec process_;
+  ContactGrid grid_;
+  ContactSolver solver_;
+  SurfelIndex index_;
+  double gridding_radius_mm_ = 1.0;
+  double removed_mm3_ = 0, time_s_ = 0;
+  // Scratch, sized once.
+  std::vector<uint32_t> found_, local_, changed_, normal_scratch_;
+  std::vector<Eigen::Vector3f> local_p_;  // found surfels in C
+  GriddingScratch gridding_;
+  std::vector<float> height_, pressure_, removal_;
+  std::vector<uint8_t> mask_;
+  std::vector<int32_t> first_touch_, last_touch_;
+  ContactTrace trace_;
+};
+
+// A connected undercut or gouge area (over the surfel neighbours).
+struct ProblemRegion {
+  ErrorClass kind = ErrorClass::kUndercut;
+  double area_mm2 = 0;
+  Eigen::Vector3d centroid_mm = Eigen::Vector3d::Zero();
+  double worst_mm = 0;  // the largest excess over the band (undercut) or deficit (gouge)
+  int surfels = 0;
+  int first_contact = -1, last_contact = -1;  // contact points that touched it (-1: none)
+};
+
+// Connected problem regions of the toleranced surfels (patch_toleranced[patch] != 0).
+std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const SurfelState& state,
+                                              const ToleranceBand& band,
+                                              const std::vector<uint8_t>& patch_toleranced,
+                                              const std::vector<int32_t>& first_touch,
+                                              const std::vector<int32_t>& last_touch);
+
+}  // namespace surfgrind::sim
