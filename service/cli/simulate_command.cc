@@ -152,7 +152,32 @@ int RunSimulate(const SimulateOptions& o) {
                   " surfels inside the wheel body off its face");
     }
     if (traced[k]) {
-      WriteTraceCsv(out / "trace" / (std::to_string(k) + ".csv"), simulation.last_trace());
+      const sim::ContactTrace& tr = simulation.last_trace();
+      WriteTraceCsv(out / "trace" / (std::to_string(k) + ".csv"), tr);
+      const sim::FieldPanel base{"",
+                                 "",
+                                 tr.grid.nx,
+                                 tr.grid.ny,
+                                 tr.grid.x0_mm,
+                                 tr.grid.y0_mm,
+                                 tr.grid.dx_mm,
+                                 tr.grid.dy_mm,
+                                 {},
+                                 tr.mask};
+      sim::FieldPanel panels[3] = {base, base, base};
+      panels[0].title = "contact situation: penetration";
+      panels[0].unit = "mm";
+      panels[0].values = tr.penetration_mm;
+      panels[1].title = "pressure";
+      panels[1].unit = "MPa";
+      panels[1].values = tr.pressure_mpa;
+      panels[2].title = "removal";
+      panels[2].unit = "mm";
+      panels[2].values = tr.removal_mm;
+      char title[160];
+      std::snprintf(title, sizeof title, "contact point %zu: force %.2f N, approach %.4f mm", k,
+                    r.force_n, r.approach_mm);
+      sim::WriteFieldPanelsPng(out / "trace" / (std::to_string(k) + ".png"), title, panels);
     }
     if ((k + 1) % static_cast<size_t>(o.progress_every) == 0 || k + 1 == points.size()) {
       const sim::Assessment a = sim::Assess(state.d_mm, model->area_mm2, band);

@@ -10,6 +10,20 @@
 #include "sim_core/test_shapes.h"
 #include "surfgrind/sim/assess/assessment.h"
 
+#include <atomic>
+#include <cstdlib>
+#include <new>
+
+// Counting allocator for the no-allocation check (this test binary only).
+static std::atomic<size_t> g_allocations{0};
+void* operator new(size_t n) {
+  ++g_allocations;
+  if (void* p = std::malloc(n ? n : 1)) return p;
+  throw std::bad_alloc();
+}
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete(void* p, size_t) noexcept { std::free(p); }
+
 namespace surfgrind::sim {
 namespace {
 
@@ -120,6 +134,118 @@ TEST(Gridding, KrigingGridsThePeakAndVolumeWithinOnePercentToo) {
   EXPECT_NEAR(peak, h0, 0.01 * h0);
   const double exact = M_PI * h0 * rho * rho / 2;
   EXPECT_NEAR(volume, exact, 0.01 * exact);
+}
+
+// --- the whole contact step on the plate pass ---------------------------------------------
+
+namespace pass {
+
+struct PassSetup {
+  double force_n = 20, feed_mm_s = 10, belt_m_s = 20, spacing_mm = 0.5, step_mm = 0.25;
+  ContactModel model = ContactModel::kWinkler;
+};
+
+struct PassResult {
+  double removed_mm3 = 0;
+  double mid_depth_mm = 0;  // removal at the middle of the pass, on the pass line
+  double force_min = 1e9, force_max = 0;
+  int no_contact = 0, unconverged = 0;
+};
+
+const double kCa = 2.5e-5, kKa = 1.0;
+
+PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
+  const auto m = Build(testing::Plate(), s.spacing_mm, 0.2);
+  SurfelState state = MakeSurfelState(*m);
+  WheelSpec wheel;  // the plate_pass.json wheel
+  wheel.radius_mm = 50;
+  wheel.width_mm = 25;
+  wheel.edge_radius_mm = 3;
+  wheel.youngs_modulus_mpa = 10;
+  wheel.poisson_ratio = 0.45;
+  wheel.rubber_thickness_mm = 20;
+  wheel.model = s.model;
+  ProcessSpec process;
+  process.removal_coefficient_mm2_per_n = kCa;
+  process.grit_factor = kKa;
+  process.belt_speed_mm_s = 1000 * s.belt_m_s;
+  ProcessSimulation sim(*m, state, wheel, process);
+  std::vector<PathPoint> path(2);
+  for (int k = 0; k < 2; ++k) {
+    path[k].p_WC = Eigen::Vector3d(20 + 60 * k, 25, 0.2);
+    path[k].force_n = s.force_n;
+    path[k].feed_mm_s = s.feed_mm_s;
+  }
+  const auto points = Densify(path, {s.step_mm, 0.5});
+  PassResult r;
+  for (size_t k = 0; k < points.size(); ++k) {
+    if (k == 2 && allocations) *allocations = g_allocations.load();
+    const ContactPointResult c = sim.Step(points[k], static_cast<int>(k));
+    r.no_contact += c.no_contact;
+    r.unconverged += !c.converged;
+    r.force_min = std::min(r.force_min, c.force_n);
+    r.force_max = std::max(r.force_max, c.force_n);
+  }
+  if (allocations) *allocations = g_allocations.load() - *allocations;
+  r.removed_mm3 = sim.removed_volume_mm3();
+  // The depth at the middle of the pass: the surfels nearest (50, 25).
+  double best = 1e9;
+  for (size_t i = 0; i < m->size(); ++i) {
+    const double dist = (m->p_WB[i] - Eigen::Vector3f(50, 25, 0)).norm();
+    if (dist < best) {
+      best = dist;
+      r.mid_depth_mm = 0.2 - state.d_mm[i];
+    }
+  }
+  return r;
+}
+
+}  // namespace pass
+
+TEST(Process, PlatePassRemovesHammannsVolume) {
+  // Hammann integrated over a straight pass at constant force: V = C_A K_A k_t V_b F L / V_w.
+  const pass::PassSetup s;
+  const pass::PassResult r = pass::RunPass(s);
+  EXPECT_EQ(r.no_contact, 0);
+  EXPECT_EQ(r.unconverged, 0);
+  EXPECT_NEAR(r.force_min, s.force_n, 1e-6 * s.force_n);
+  EXPECT_NEAR(r.force_max, s.force_n, 1e-6 * s.force_n);
+  const double expected =
+      pass::kCa * pass::kKa * 1.0 * 1000 * s.belt_m_s * s.force_n * 60.0 / s.feed_mm_s;
+  EXPECT_NEAR(r.removed_mm3, expected, 0.01 * expected);
+}
+
+TEST(Process, DepthRisesWithForceAndBeltSpeedAndFallsWithFeed) {
+  const pass::PassSetup base;
+  const double d0 = pass::RunPass(base).mid_depth_mm;
+  pass::PassSetup s = base;
+  s.force_n = 40;
+  EXPECT_GT(pass::RunPass(s).mid_depth_mm, 1.2 * d0);
+  s = base;
+  s.belt_m_s = 30;
+  EXPECT_NEAR(pass::RunPass(s).mid_depth_mm, 1.5 * d0, 0.02 * d0);  // linear in V_b
+  s = base;
+  s.feed_mm_s = 20;
+  EXPECT_NEAR(pass::RunPass(s).mid_depth_mm, 0.5 * d0, 0.02 * d0);  // inverse in V_w
+}
+
+TEST(Process, HalvingTheStepAndTheSpacingChangesTheDepthByLessThanOnePercent) {
+  pass::PassSetup s;
+  s.spacing_mm = 0.5;
+  s.step_mm = 0.5;
+  const double coarse = pass::RunPass(s).mid_depth_mm;
+  s.spacing_mm = 0.25;
+  s.step_mm = 0.25;
+  const double fine = pass::RunPass(s).mid_depth_mm;
+  EXPECT_GT(fine, 0);
+  EXPECT_NEAR(coarse, fine, 0.01 * fine);
+}
+
+TEST(Process, SteppingAContactPointAllocatesNothing) {
+  size_t allocations = 0;
+  pass::PassSetup s;
+  pass::RunPass(s, &allocations);
+  EXPECT_EQ(allocations, 0u);
 }
 
 }  // namespace

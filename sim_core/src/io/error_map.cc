@@ -886,4 +886,84 @@ void WriteErrorMapPng(const std::filesystem::path& path, const WorkpieceModel& m
   file.Commit();
 }
 
+namespace {
+
+// A perceptual-ish ramp (dark blue, teal, green, yellow) for fields without a tolerance band.
+Rgb Ramp(double t) {
+  static constexpr Rgb kStops[5] = {
+      {40, 30, 110}, {40, 100, 170}, {40, 160, 130}, {150, 200, 60}, {250, 230, 40}};
+  t = std::clamp(t, 0.0, 1.0) * 4;
+  const int k = std::min(3, static_cast<int>(t));
+  const double f = t - k;
+  Rgb c;
+  for (int i = 0; i < 3; ++i) {
+    c[i] = static_cast<uint8_t>(std::lround(kStops[k][i] + (kStops[k + 1][i] - kStops[k][i]) * f));
+  }
+  return c;
+}
+
+}  // namespace
+
+void WriteFieldPanelsPng(const std::filesystem::path& path, const std::string& title,
+                         std::span<const FieldPanel> panels, int width_px, int height_px) {
+  if (panels.empty() || width_px < 200 || height_px < 150 || width_px > 8192 || height_px > 8192) {
+    throw Error(ErrorCode::kInvalidArgument, path.string(), "no panels or an unusable image size");
+  }
+  Canvas canvas(width_px, height_px);
+  const int s = 2, margin = 16;
+  DrawText(canvas, margin, margin, title, kInk, s);
+  const int top = margin + 5 * kCapHeight * s, bottom = height_px - margin - 4 * kCapHeight * s;
+  const int pw =
+      (width_px - margin * (static_cast<int>(panels.size()) + 1)) / static_cast<int>(panels.size());
+  for (size_t k = 0; k < panels.size(); ++k) {
+    const FieldPanel& p = panels[k];
+    const int x0 = margin + static_cast<int>(k) * (pw + margin);
+    if (p.nx <= 0 || p.ny <= 0 || p.values.size() < static_cast<size_t>(p.nx) * p.ny) continue;
+    float lo = INFINITY, hi = -INFINITY;
+    auto valid = [&](size_t c) {
+      return std::isfinite(p.values[c]) && (p.mask.empty() || p.mask[c] != 0);
+    };
+    for (size_t c = 0; c < static_cast<size_t>(p.nx) * p.ny; ++c) {
+      if (!valid(c)) continue;
+      lo = std::min(lo, p.values[c]);
+      hi = std::max(hi, p.values[c]);
+    }
+    DrawText(canvas, x0, top - 2 * kCapHeight * s, p.title + " [" + p.unit + "]", kInk, s);
+    // Fit the field's aspect ratio into the panel.
+    const double fw = p.nx * p.dx_mm, fh = p.ny * p.dy_mm;
+    const double scale = std::min(pw / fw, (bottom - top) / fh);
+    const int iw = std::max(1, static_cast<int>(fw * scale)),
+              ih = std::max(1, static_cast<int>(fh * scale));
+    const int ox = x0 + (pw - iw) / 2, oy = top + ((bottom - top) - ih) / 2;
+    for (int py = 0; py < ih; ++py) {
+      const int j =
+          std::min(p.ny - 1, static_cast<int>((ih - 1 - py) * p.ny / static_cast<double>(ih)));
+      for (int px = 0; px < iw; ++px) {
+        const int i = std::min(p.nx - 1, static_cast<int>(px * p.nx / static_cast<double>(iw)));
+        const size_t c = i + static_cast<size_t>(p.nx) * j;
+        const Rgb col =
+            valid(c) ? Ramp(hi > lo ? (p.values[c] - lo) / (hi - lo) : 0.5) : Rgb{235, 235, 235};
+        canvas.FillRect(ox + px, oy + py, ox + px + 1, oy + py + 1, col);
+      }
+    }
+    canvas.Outline(ox - 1, oy - 1, ox + iw + 1, oy + ih + 1, kFaintInk);
+    const std::string range = std::isfinite(lo) ? Printf("%.3g to %.3g %s", lo, hi, p.unit.c_str())
+                                                : std::string("no data");
+    DrawText(canvas, x0, bottom + kCapHeight * s, range, kInk, s);
+    DrawText(canvas, x0, bottom + 2 * kCapHeight * s + 6,
+             Printf("x %.1f to %.1f mm (belt), y %.1f to %.1f mm (axis)", p.x0_mm, p.x0_mm + fw,
+                    p.y0_mm, p.y0_mm + fh),
+             kFaintInk, 1);
+  }
+  std::vector<uint8_t> bytes;
+  PngSink sink{&bytes};
+  PngErrorText error{};
+  if (!EncodePng(canvas.rgb.data(), canvas.w, canvas.h, &sink, &error)) {
+    throw Error(ErrorCode::kInternal, path.string(), "PNG encoding failed");
+  }
+  AtomicFile file(path);
+  file.Write(bytes.data(), bytes.size());
+  file.Commit();
+}
+
 }  // namespace surfgrind::sim

@@ -3,6 +3,8 @@
 #pragma once
 
 #include <filesystem>
+#include <span>
+#include <string>
 
 #include "surfgrind/sim/assess/assessment.h"
 #include "surfgrind/sim/surfel/surfel_state.h"
@@ -21,5 +23,22 @@ struct ErrorMapOptions {
 void WriteErrorMapPng(const std::filesystem::path& path, const WorkpieceModel& model,
                       const SurfelState& state, const ToleranceBand& band,
                       const ErrorMapOptions& options = {});
+
+// A scalar field on a regular grid, for the contact traces (the paper's Fig. 5): values[i + nx j]
+// at (x0 + (i + 0.5) dx, y0 + (j + 0.5) dy); cells with mask 0 (or a NaN value) are blank.
+struct FieldPanel {
+  std::string title;  // e.g. "pressure"
+  std::string unit;   // e.g. "MPa"
+  int nx = 0, ny = 0;
+  double x0_mm = 0, y0_mm = 0, dx_mm = 1, dy_mm = 1;
+  std::span<const float> values;
+  std::span<const uint8_t> mask;  // empty: every cell
+};
+
+// Panels side by side, each a heatmap (x to the right, y up) with its title, its range and a
+// colour ramp; a title line on top. Written atomically; errors name the file.
+void WriteFieldPanelsPng(const std::filesystem::path& path, const std::string& title,
+                         std::span<const FieldPanel> panels, int width_px = 1500,
+                         int height_px = 560);
 
 }  // namespace surfgrind::sim
