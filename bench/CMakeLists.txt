@@ -5,3 +5,6 @@ target_include_directories(model_bench PRIVATE ${PROJECT_SOURCE_DIR}/tests)
 
 add_executable(contact_bench contact_bench.cc)
 target_link_libraries(contact_bench PRIVATE surfgrind::sim_core benchmark::benchmark surfgrind_warnings)
+
+add_executable(process_bench process_bench.cc)
+target_link_libraries(process_bench PRIVATE surfgrind::sim_core benchmark::benchmark surfgrind_warnings)

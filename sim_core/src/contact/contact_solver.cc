@@ -1,20 +1,731 @@
-// STUB: being implemented.
+// The elastic contact-wheel solver: Polonsky-Keer constrained conjugate gradients (position
+// control) on a DC-FFT (zero-padded, non-periodic) convolution, with a bracketed root find on the
+// approach for force control. See contact_solver.h for the contract.
+//
+// Kernels (u = K * p, the wheel surface's deflection toward the wheel centre):
+//  * kHalfSpace: Love's (1929) influence coefficients of a uniformly loaded dx * dy cell on an
+//    elastic half-space, E* = E / (1 - nu^2) (the workpiece is rigid).
+//  * kElasticLayer: a layer of thickness t bonded to a rigid hub. Its surface compliance in
+//    Fourier space is the half-space compliance 2 / (E* k) divided by the correction factor
+//      corr(Q) = ((3-4nu) cosh 2Q + 2Q^2 + 5 + 4nu(2nu-3)) / ((3-4nu) sinh 2Q - 2Q),  Q = k t
+//    (ContactMechanics FFTElasticHalfSpace; limits corr -> 1 for Q -> inf and stiffness
+//    E* k corr / 2 -> E(1-nu)/((1+nu)(1-2nu)t), the oedometric modulus over t, for Q -> 0).
+//    We do NOT sample this compliance on the FFT lattice (that periodises the kernel and makes the
+//    q = 0 term ambiguous: the half-space part diverges there). Instead we write
+//      K_layer = K_love - D,   D(k) = (2 / (E* k)) (1 - 1/corr(k t)),
+//    and evaluate the real-space correction by an exact axisymmetric Hankel transform:
+//      d(r) = 1/(pi E* t) * int_0^inf f(Q) J0(Q r / t) dQ,   f = 1 - 1/corr.
+//    f(0) = 1, so d's far field is exactly the half-space tail 1/(pi E* r), which cancels Love's
+//    tail: the layer kernel decays exponentially (its compliance is analytic in k^2; the q = 0
+//    term is the finite Winkler compliance t (1+nu)(1-2nu)/(E(1-nu)), reproduced exactly because no
+//    lattice sampling is involved). f decays like Q^2 exp(-2Q), so d is smooth (no singularity at
+//    r = 0): Love keeps the cell-integrated near-field singularity exact and the smooth correction
+//    is integrated over the source cell with 4 x 4 Gauss points from a finely tabulated d(r)
+//    (cubic interpolation). Beyond r = 30 t the layer kernel is set to 0 (it is below 1e-12 of
+//    its peak there). The kernel is then zero-padded exactly like the half-space one.
+//  * kWinkler: p = k max(I, 0) per cell with the oedometric layer stiffness
+//    k = E (1 - nu) / ((1 + nu)(1 - 2 nu) t), the q -> 0 limit of the layer. No solve.
 #include "surfgrind/sim/contact/contact_solver.h"
 
+#include <fftw3.h>
+
+#include <algorithm>
+#include <cmath>
 #include <limits>
+#include <mutex>
+#include <numbers>
+#include <stdexcept>
+#include <vector>
 
 namespace surfgrind::sim {
-double WheelGap(const WheelSpec&, double, double) { return std::numeric_limits<double>::infinity(); }
+namespace {
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+constexpr double kPi = std::numbers::pi;
+
+// FFTW's planner (plan creation and destruction) is not thread-safe; fftw_execute is. Solvers are
+// used one per thread, so their constructors and destructors may run concurrently: serialise.
+std::mutex& FftwPlannerMutex() {
+  static std::mutex mutex;
+  return mutex;
+}
+
+// Bessel J0 (rational / asymptotic approximations of Hart, as in Numerical Recipes; |error| about
+// 1e-8), several times faster than std::cyl_bessel_j.
+double BesselJ0(double x) {
+  const double ax = std::fabs(x);
+  if (ax < 8.0) {
+    const double y = x * x;
+    const double a1 =
+        57568490574.0 +
+        y * (-13362590354.0 +
+             y * (651619640.7 + y * (-11214424.18 + y * (77392.33017 + y * (-184.9052456)))));
+    const double a2 =
+        57568490411.0 +
+        y * (1029532985.0 + y * (9494680.718 + y * (59272.64853 + y * (267.8532712 + y))));
+    return a1 / a2;
+  }
+  const double z = 8.0 / ax;
+  const double y = z * z;
+  const double xx = ax - 0.785398164;
+  const double a1 =
+      1.0 +
+      y * (-0.1098628627e-2 + y * (0.2734510407e-4 + y * (-0.2073370639e-5 + y * 0.2093887211e-6)));
+  const double a2 =
+      -0.1562499995e-1 +
+      y * (0.1430488765e-3 + y * (-0.6911147651e-5 + y * (0.7621095161e-6 - y * 0.934935152e-7)));
+  return std::sqrt(0.636619772 / ax) * (std::cos(xx) * a1 - z * std::sin(xx) * a2);
+}
+
+// Love's displacement at (x, y) from unit pressure on the cell [-a, a] x [-b, b], times pi E*.
+double LoveTimesPiEstar(double x, double y, double a, double b) {
+  x = std::fabs(x);
+  y = std::fabs(y);
+  const double xp = x + a, xm = x - a, yp = y + b, ym = y - b;
+  const double rpp = std::hypot(xp, yp), rpm = std::hypot(xp, ym);
+  const double rmp = std::hypot(xm, yp), rmm = std::hypot(xm, ym);
+  return xp * std::log((yp + rpp) / (ym + rpm)) + yp * std::log((xp + rpp) / (xm + rmp)) +
+         xm * std::log((ym + rmm) / (yp + rmp)) + ym * std::log((xm + rmm) / (xp + rpm));
+}
+
+// 1 - 1/corr(Q), written without cancellation (num - den computed analytically).
+double LayerF(double q, double nu) {
+  if (q > 300) return 0;
+  const double c = 3 - 4 * nu;
+  const double num = c * std::cosh(2 * q) + 2 * q * q + 5 + 4 * nu * (2 * nu - 3);
+  const double diff = c * std::exp(-2 * q) + 2 * q * q + 2 * q + 5 + 8 * nu * nu - 12 * nu;
+  return diff / num;
+}
+
+}  // namespace
+
+double WheelGap(const WheelSpec& wheel, double x_mm, double y_mm) {
+  const double r = wheel.radius_mm;
+  const double half_w = 0.5 * wheel.width_mm;
+  const double ay = std::fabs(y_mm);
+  const double ax = std::fabs(x_mm);
+  if (!(ax < r) || !(ay < half_w)) return kInf;  // also NaN -> +inf
+  double gap = r - std::sqrt(r * r - x_mm * x_mm);
+  const double re = std::clamp(wheel.edge_radius_mm, 0.0, half_w);
+  const double y_flat = half_w - re;
+  if (re > 0 && ay > y_flat) {
+    const double s = ay - y_flat;  // < re
+    gap += re - std::sqrt(re * re - s * s);
+  }
+  return gap;
+}
+
 struct ContactSolver::Impl {
   WheelSpec wheel;
   ContactGrid grid;
+  ContactSolverOptions opt;
+  int nx = 0, ny = 0, n = 0;    // grid
+  int px = 0, py = 0, ncx = 0;  // padded grid, complex row length px / 2 + 1
+  double area = 0;
+  double estar = 0;
+  double k_winkler = 0;
+  bool warm = false;
+  bool have_prev = false;
+  double prev_excess = 0;  // delta - delta_touch of the previous force-control solve
+
+  std::vector<double> gap;   // WheelGap at the cell centres
+  std::vector<double> base;  // height - gap (interference = base + delta)
+  std::vector<uint8_t> ok;   // cell may carry pressure
+  std::vector<double> p, u, g, t, r, pold, prev_p;
+  std::vector<double> kspec;  // real kernel spectrum, scaled by 1 / (px py)
+  double* pad_in = nullptr;
+  double* pad_out = nullptr;
+  fftw_complex* spec = nullptr;
+  fftw_plan fwd = nullptr, inv = nullptr;
+  int ok_count = 0;
+
+  Impl(const WheelSpec& w, const ContactGrid& gr, const ContactSolverOptions& o);
+  ~Impl();
+  void BuildKernel();
+  void Convolve(const double* in, double* out);
+  int Prepare(std::span<const float> h, std::span<const uint8_t> mask);
+  double TouchApproach() const;
+  double Force() const;
+  // PK-CG at approach delta starting from p; returns converged, adds iterations.
+  bool SolveCg(double delta, int* iterations);
+  // Polonsky-Keer load-controlled CG (mean-gap Lagrange subtraction, load rescaling): the
+  // first guess of force control. Starts from p; returns the approach (the mean gap).
+  double SolveCgLoad(double force, double delta_guess, int* iterations);
+  double WinklerForce(double delta, int* active) const;
+  void WinklerPressure(double delta);
+  ContactResult Finish(double delta, bool converged, int iterations, std::span<float> out);
 };
-ContactSolver::ContactSolver(const WheelSpec& wheel, const ContactGrid& grid, const ContactSolverOptions&)
-    : impl_(std::make_unique<Impl>(Impl{wheel, grid})) {}
+
+ContactSolver::Impl::Impl(const WheelSpec& w, const ContactGrid& gr, const ContactSolverOptions& o)
+    : wheel(w), grid(gr), opt(o) {
+  if (grid.nx <= 0 || grid.ny <= 0 || !(grid.dx_mm > 0) || !(grid.dy_mm > 0))
+    throw std::invalid_argument("ContactSolver: bad grid");
+  if (!(wheel.youngs_modulus_mpa > 0) || !(wheel.poisson_ratio >= 0) ||
+      !(wheel.poisson_ratio < 0.5))
+    throw std::invalid_argument("ContactSolver: bad elastic constants");
+  if (wheel.model != ContactModel::kHalfSpace && !(wheel.rubber_thickness_mm > 0))
+    throw std::invalid_argument("ContactSolver: rubber thickness must be > 0");
+  nx = grid.nx;
+  ny = grid.ny;
+  n = nx * ny;
+  area = grid.cell_area_mm2();
+  const double nu = wheel.poisson_ratio;
+  estar = wheel.youngs_modulus_mpa / (1 - nu * nu);
+  if (wheel.model != ContactModel::kHalfSpace)
+    k_winkler =
+        wheel.youngs_modulus_mpa * (1 - nu) / ((1 + nu) * (1 - 2 * nu) * wheel.rubber_thickness_mm);
+  gap.resize(n);
+  base.resize(n);
+  ok.resize(n);
+  p.assign(n, 0.0);
+  prev_p.assign(n, 0.0);
+  for (int j = 0; j < ny; ++j)
+    for (int i = 0; i < nx; ++i)
+      gap[i + nx * j] =
+          WheelGap(wheel, grid.x0_mm + (i + 0.5) * grid.dx_mm, grid.y0_mm + (j + 0.5) * grid.dy_mm);
+  if (wheel.model == ContactModel::kWinkler) return;
+  u.assign(n, 0.0);
+  g.assign(n, 0.0);
+  t.assign(n, 0.0);
+  r.assign(n, 0.0);
+  pold.assign(n, 0.0);
+  px = 2 * nx;
+  py = 2 * ny;
+  ncx = px / 2 + 1;
+  pad_in = fftw_alloc_real(static_cast<size_t>(px) * py);
+  pad_out = fftw_alloc_real(static_cast<size_t>(px) * py);
+  spec = fftw_alloc_complex(static_cast<size_t>(ncx) * py);
+  // FFTW_MEASURE, measured on this 2-core machine (padded 64^2 / 128^2 / 256^2 grids): planning
+  // 0.4 / 0.8 / 1.3 s the first time in a process (FFTW keeps the wisdom, so later solvers of the
+  // same size plan in about 1 ms), runs 1.1-2.4x faster than FFTW_ESTIMATE plans (ESTIMATE plans in
+  // 1.5-15 ms). Plans are made once per solver and run tens of thousands of times: MEASURE.
+  {
+    std::lock_guard<std::mutex> lock(FftwPlannerMutex());
+    fwd = fftw_plan_dft_r2c_2d(py, px, pad_in, spec, FFTW_MEASURE);
+    inv = fftw_plan_dft_c2r_2d(py, px, spec, pad_out, FFTW_MEASURE);
+  }
+  if (!fwd || !inv) throw std::runtime_error("ContactSolver: FFTW planning failed");
+  kspec.assign(static_cast<size_t>(ncx) * py, 0.0);
+  BuildKernel();
+  std::fill(pad_in, pad_in + static_cast<size_t>(px) * py, 0.0);
+}
+
+ContactSolver::Impl::~Impl() {
+  {
+    std::lock_guard<std::mutex> lock(FftwPlannerMutex());
+    if (fwd) fftw_destroy_plan(fwd);
+    if (inv) fftw_destroy_plan(inv);
+  }
+  fftw_free(pad_in);
+  fftw_free(pad_out);
+  fftw_free(spec);
+}
+
+void ContactSolver::Impl::BuildKernel() {
+  const double dx = grid.dx_mm, dy = grid.dy_mm;
+  const double inv_pi_estar = 1.0 / (kPi * estar);
+  // Real-space kernel on the padded grid, offsets -nx..nx-1 wrapped (offset nx is never used by
+  // the linear convolution; it gets the symmetric value so the spectrum stays real).
+  std::vector<double> kr(static_cast<size_t>(px) * py);
+  auto offset = [](int idx, int np) { return idx <= np / 2 ? idx : idx - np; };
+  for (int j = 0; j < py; ++j)
+    for (int i = 0; i < px; ++i)
+      kr[i + static_cast<size_t>(px) * j] =
+          inv_pi_estar *
+          LoveTimesPiEstar(offset(i, px) * dx, offset(j, py) * dy, 0.5 * dx, 0.5 * dy);
+
+  if (wheel.model == ContactModel::kElasticLayer) {
+    const double th = wheel.rubber_thickness_mm;
+    const double nu = wheel.poisson_ratio;
+    const double r_dom = std::hypot((nx + 1) * dx, (ny + 1) * dy);
+    const double r_cut = 30 * th;
+    const double r_tab = std::min(r_dom, r_cut);
+    const double dr = std::min(th / 32, r_tab / 256);
+    const int nr = static_cast<int>(std::ceil(r_tab / dr)) + 3;
+    constexpr double kQmax = 40;
+    double dq = std::min(0.02, 0.3 * th / r_tab);
+    int nq = static_cast<int>(std::ceil(kQmax / dq));
+    nq += nq % 2;
+    dq = kQmax / nq;
+    std::vector<double> fq(nq + 1), wq(nq + 1);
+    for (int m = 0; m <= nq; ++m) {
+      fq[m] = LayerF(m * dq, nu);
+      wq[m] = (m == 0 || m == nq) ? 1.0 : (m % 2 ? 4.0 : 2.0);
+    }
+    std::vector<double> table(nr);
+    for (int ir = 0; ir < nr; ++ir) {
+      const double s = ir * dr / th;
+      double sum = 0;
+      for (int m = 0; m <= nq; ++m) sum += wq[m] * fq[m] * BesselJ0(m * dq * s);
+      table[ir] = sum * dq / 3 * inv_pi_estar / th;
+    }
+    auto d_of_r = [&](double rr) {  // Catmull-Rom on the uniform table
+      const double xr = rr / dr;
+      int i1 = static_cast<int>(xr);
+      if (i1 >= nr - 2) return inv_pi_estar / rr;  // not reached inside r_cut
+      const double f = xr - i1;
+      const double y1 = table[i1], y2 = table[i1 + 1];
+      const double y0 = i1 > 0 ? table[i1 - 1] : table[1];  // d is even in r
+      const double y3 = table[i1 + 2];
+      return y1 +
+             0.5 * f *
+                 (y2 - y0 + f * (2 * y0 - 5 * y1 + 4 * y2 - y3 + f * (3 * (y1 - y2) + y3 - y0)));
+    };
+    static constexpr double kGx[4] = {-0.8611363115940526, -0.3399810435848563, 0.3399810435848563,
+                                      0.8611363115940526};
+    static constexpr double kGw[4] = {0.3478548451374538, 0.6521451548625461, 0.6521451548625461,
+                                      0.3478548451374538};
+    for (int j = 0; j < py; ++j)
+      for (int i = 0; i < px; ++i) {
+        const double xc = offset(i, px) * dx, yc = offset(j, py) * dy;
+        double& k = kr[i + static_cast<size_t>(px) * j];
+        if (std::hypot(xc, yc) > r_cut - std::hypot(dx, dy)) {
+          k = 0;
+          continue;
+        }
+        double sum = 0;
+        for (int a = 0; a < 4; ++a)
+          for (int b = 0; b < 4; ++b)
+            sum += kGw[a] * kGw[b] *
+                   d_of_r(std::hypot(xc + 0.5 * dx * kGx[a], yc + 0.5 * dy * kGx[b]));
+        k -= 0.25 * dx * dy * sum;
+      }
+  }
+  // Spectrum of the (even) kernel: real up to rounding; keep the real part, scaled for c2r.
+  std::copy(kr.begin(), kr.end(), pad_in);
+  fftw_execute_dft_r2c(fwd, pad_in, spec);
+  const double scale = 1.0 / (static_cast<double>(px) * py);
+  for (size_t m = 0; m < kspec.size(); ++m) kspec[m] = spec[m][0] * scale;
+}
+
+void ContactSolver::Impl::Convolve(const double* in, double* out) {
+  for (int j = 0; j < ny; ++j)
+    std::copy(in + static_cast<size_t>(nx) * j, in + static_cast<size_t>(nx) * (j + 1),
+              pad_in + static_cast<size_t>(px) * j);
+  fftw_execute_dft_r2c(fwd, pad_in, spec);
+  const size_t nc = kspec.size();
+  for (size_t m = 0; m < nc; ++m) {
+    spec[m][0] *= kspec[m];
+    spec[m][1] *= kspec[m];
+  }
+  fftw_execute_dft_c2r(inv, spec, pad_out);
+  for (int j = 0; j < ny; ++j)
+    std::copy(pad_out + static_cast<size_t>(px) * j, pad_out + static_cast<size_t>(px) * j + nx,
+              out + static_cast<size_t>(nx) * j);
+}
+
+int ContactSolver::Impl::Prepare(std::span<const float> h, std::span<const uint8_t> mask) {
+  if (h.size() != static_cast<size_t>(n) || mask.size() != static_cast<size_t>(n))
+    throw std::invalid_argument("ContactSolver: height/mask size != nx * ny");
+  ok_count = 0;
+  for (int c = 0; c < n; ++c) {
+    const double hc = h[c];
+    const bool good = mask[c] != 0 && std::isfinite(hc) && std::isfinite(gap[c]);
+    ok[c] = good;
+    base[c] = good ? hc - gap[c] : -kInf;
+    ok_count += good;
+  }
+  return ok_count;
+}
+
+double ContactSolver::Impl::TouchApproach() const {
+  double best = -kInf;
+  for (int c = 0; c < n; ++c)
+    if (ok[c]) best = std::max(best, base[c]);
+  return -best;  // at delta = -max(base) the wheel just touches
+}
+
+double ContactSolver::Impl::Force() const {
+  double s = 0;
+  for (int c = 0; c < n; ++c) s += p[c];
+  return s * area;
+}
+
+bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
+  // Minimises 1/2 p.Kp - p.I over p >= 0 (I = base + delta): the gradient is the deformed gap
+  // g = u - I, so the position-control PK iteration has no mean-gap (Lagrange) subtraction and no
+  // load rescaling; the constraint is just p >= 0 on the cells that may carry pressure.
+  double psum = 0;
+  for (int c = 0; c < n; ++c) {
+    if (!ok[c]) p[c] = 0;
+    psum += p[c];
+  }
+  if (psum <= 0) {
+    // Cold start: p = s max(I, 0) with the energy-minimising s = v.I / v.Kv.
+    bool any = false;
+    for (int c = 0; c < n; ++c) {
+      const double ic = ok[c] ? base[c] + delta : 0;
+      t[c] = ic > 0 ? ic : 0;
+      any |= ic > 0;
+    }
+    if (!any) {
+      std::fill(p.begin(), p.end(), 0.0);
+      return true;
+    }
+    Convolve(t.data(), r.data());
+    double num = 0, den = 0;
+    for (int c = 0; c < n; ++c) {
+      if (t[c] > 0) num += t[c] * (base[c] + delta);
+      den += t[c] * r[c];
+    }
+    const double s = den > 0 ? num / den : 0;
+    for (int c = 0; c < n; ++c) p[c] = s * t[c];
+  }
+  Convolve(p.data(), u.data());
+  bool restart = true;
+  double g_old = 1;
+  for (int it = 0; it < opt.max_iterations; ++it) {
+    ++*iterations;
+    double gg = 0;
+    for (int c = 0; c < n; ++c) {
+      g[c] = u[c] - (base[c] + delta);  // -inf base -> +inf, never used for masked cells
+      if (p[c] > 0) gg += g[c] * g[c];
+    }
+    if (gg == 0) return true;  // exact solution (or no contact)
+    const double beta = restart ? 0.0 : gg / g_old;
+    g_old = gg;
+    for (int c = 0; c < n; ++c) t[c] = p[c] > 0 ? g[c] + beta * t[c] : 0.0;
+    Convolve(t.data(), r.data());
+    double num = 0, den = 0;
+    for (int c = 0; c < n; ++c)
+      if (p[c] > 0) {
+        num += g[c] * t[c];
+        den += r[c] * t[c];
+      }
+    if (!(den > 0)) return false;
+    const double tau = num / den;
+    bool extra = false, added = false;
+    double dsum = 0, nsum = 0;
+    for (int c = 0; c < n; ++c) {
+      const double old = p[c];
+      double pc = old;
+      if (old > 0) {
+        pc = old - tau * t[c];
+        if (pc < 0) {
+          pc = 0;
+          extra = true;
+        }
+      } else if (ok[c] && g[c] < 0) {
+        pc = -tau * g[c];  // penetrating cell outside the contact set: add it, restart CG
+        extra = added = true;
+      }
+      p[c] = pc;
+      dsum += std::fabs(pc - old);
+      nsum += pc;
+    }
+    if (nsum <= 0) {
+      std::fill(u.begin(), u.end(), 0.0);
+      restart = true;
+      continue;
+    }
+    if (extra) {
+      Convolve(p.data(), u.data());
+    } else {
+      for (int c = 0; c < n; ++c) u[c] -= tau * r[c];
+    }
+    restart = added;
+    const double err = dsum / nsum;
+    if (err < opt.tolerance && !added) return true;
+  }
+  return false;
+}
+
+double ContactSolver::Impl::SolveCgLoad(double force, double delta_guess, int* iterations) {
+  const double target_sum = force / area;
+  double psum = 0;
+  for (int c = 0; c < n; ++c) {
+    if (!ok[c]) p[c] = 0;
+    psum += p[c];
+  }
+  if (psum <= 0) {
+    for (int c = 0; c < n; ++c) {
+      const double ic = ok[c] ? base[c] + delta_guess : 0;
+      p[c] = ic > 0 ? ic : 0;
+      psum += p[c];
+    }
+    if (psum <= 0) return delta_guess;
+  }
+  for (int c = 0; c < n; ++c) p[c] *= target_sum / psum;
+  Convolve(p.data(), u.data());
+  bool restart = true;
+  double g_old = 1, gbar = delta_guess;
+  for (int it = 0; it < opt.max_iterations; ++it) {
+    ++*iterations;
+    double gs = 0;
+    int ns = 0;
+    for (int c = 0; c < n; ++c) {
+      g[c] = u[c] - base[c];  // the deformed gap plus delta
+      if (p[c] > 0) {
+        gs += g[c];
+        ++ns;
+      }
+    }
+    if (ns == 0) break;
+    gbar = gs / ns;
+    double gg = 0;
+    for (int c = 0; c < n; ++c) {
+      g[c] -= gbar;
+      if (p[c] > 0) gg += g[c] * g[c];
+    }
+    if (gg == 0) break;
+    const double beta = restart ? 0.0 : gg / g_old;
+    g_old = gg;
+    for (int c = 0; c < n; ++c) t[c] = p[c] > 0 ? g[c] + beta * t[c] : 0.0;
+    Convolve(t.data(), r.data());
+    double rs = 0;
+    for (int c = 0; c < n; ++c)
+      if (p[c] > 0) rs += r[c];
+    const double rbar = rs / ns;
+    double num = 0, den = 0;
+    for (int c = 0; c < n; ++c)
+      if (p[c] > 0) {
+        num += g[c] * t[c];
+        den += (r[c] - rbar) * t[c];
+      }
+    if (!(den > 0)) break;
+    const double tau = num / den;
+    bool extra = false, added = false;
+    double nsum = 0;
+    for (int c = 0; c < n; ++c) {
+      const double old = p[c];
+      pold[c] = old;
+      double pc = old;
+      if (old > 0) {
+        pc = old - tau * t[c];
+        if (pc < 0) {
+          pc = 0;
+          extra = true;
+        }
+      } else if (ok[c] && g[c] < 0) {
+        pc = -tau * g[c];
+        extra = added = true;
+      }
+      p[c] = pc;
+      nsum += pc;
+    }
+    if (!(nsum > 0)) break;
+    const double scale = target_sum / nsum;
+    double dsum = 0;
+    for (int c = 0; c < n; ++c) {
+      p[c] *= scale;
+      dsum += std::fabs(p[c] - pold[c]);
+    }
+    if (extra) {
+      Convolve(p.data(), u.data());
+    } else {
+      for (int c = 0; c < n; ++c) u[c] = scale * (u[c] - tau * r[c]);
+    }
+    restart = added;
+    if (dsum / target_sum < opt.tolerance && !added) break;
+  }
+  return gbar;
+}
+
+double ContactSolver::Impl::WinklerForce(double delta, int* active) const {
+  double s = 0;
+  int m = 0;
+  for (int c = 0; c < n; ++c) {
+    const double ic = base[c] + delta;
+    if (ic > 0) {
+      s += ic;
+      ++m;
+    }
+  }
+  if (active) *active = m;
+  return k_winkler * area * s;
+}
+
+void ContactSolver::Impl::WinklerPressure(double delta) {
+  for (int c = 0; c < n; ++c) {
+    const double ic = base[c] + delta;
+    p[c] = ic > 0 ? k_winkler * ic : 0.0;
+  }
+}
+
+ContactResult ContactSolver::Impl::Finish(double delta, bool converged, int iterations,
+                                          std::span<float> out) {
+  ContactResult res;
+  res.approach_mm = delta;
+  res.converged = converged;
+  res.iterations = iterations;
+  double s = 0, pmax = 0;
+  int cells = 0;
+  for (int c = 0; c < n; ++c) {
+    const double pc = p[c];
+    out[c] = static_cast<float>(pc);
+    s += pc;
+    pmax = std::max(pmax, pc);
+    cells += pc > 0;
+  }
+  res.force_n = s * area;
+  res.max_pressure_mpa = pmax;
+  res.contact_cells = cells;
+  std::copy(p.begin(), p.end(), prev_p.begin());
+  have_prev = true;
+  return res;
+}
+
+ContactSolver::ContactSolver(const WheelSpec& wheel, const ContactGrid& grid,
+                             const ContactSolverOptions& options)
+    : impl_(std::make_unique<Impl>(wheel, grid, options)) {}
 ContactSolver::~ContactSolver() = default;
 const ContactGrid& ContactSolver::grid() const { return impl_->grid; }
 const WheelSpec& ContactSolver::wheel() const { return impl_->wheel; }
-ContactResult ContactSolver::SolvePosition(std::span<const float>, std::span<const uint8_t>, double, std::span<float>) { return {}; }
-ContactResult ContactSolver::SolveForce(std::span<const float>, std::span<const uint8_t>, double, std::span<float>) { return {}; }
-void ContactSolver::set_warm_start(bool) {}
+void ContactSolver::set_warm_start(bool on) { impl_->warm = on; }
+
+ContactResult ContactSolver::SolvePosition(std::span<const float> height_mm,
+                                           std::span<const uint8_t> mask, double approach_mm,
+                                           std::span<float> pressure_mpa) {
+  Impl& s = *impl_;
+  if (pressure_mpa.size() != static_cast<size_t>(s.n))
+    throw std::invalid_argument("ContactSolver: pressure size != nx * ny");
+  s.Prepare(height_mm, mask);
+  if (!std::isfinite(approach_mm) || s.ok_count == 0) {
+    std::fill(s.p.begin(), s.p.end(), 0.0);
+    return s.Finish(std::isfinite(approach_mm) ? approach_mm : 0.0, true, 0, pressure_mpa);
+  }
+  if (s.wheel.model == ContactModel::kWinkler) {
+    s.WinklerPressure(approach_mm);
+    return s.Finish(approach_mm, true, 0, pressure_mpa);
+  }
+  if (s.warm && s.have_prev)
+    std::copy(s.prev_p.begin(), s.prev_p.end(), s.p.begin());
+  else
+    std::fill(s.p.begin(), s.p.end(), 0.0);
+  int iters = 0;
+  const bool conv = s.SolveCg(approach_mm, &iters);
+  return s.Finish(approach_mm, conv, iters, pressure_mpa);
+}
+
+ContactResult ContactSolver::SolveForce(std::span<const float> height_mm,
+                                        std::span<const uint8_t> mask, double force_n,
+                                        std::span<float> pressure_mpa) {
+  Impl& s = *impl_;
+  if (pressure_mpa.size() != static_cast<size_t>(s.n))
+    throw std::invalid_argument("ContactSolver: pressure size != nx * ny");
+  s.Prepare(height_mm, mask);
+  if (!(force_n > 0) || s.ok_count == 0) {
+    std::fill(s.p.begin(), s.p.end(), 0.0);
+    return s.Finish(s.ok_count ? s.TouchApproach() : 0.0, true, 0, pressure_mpa);
+  }
+  const double d0 = s.TouchApproach();  // F(d0) = 0; F increases for delta > d0
+  const double tol = s.opt.force_rel_tol * force_n;
+
+  if (s.wheel.model == ContactModel::kWinkler) {
+    // F(delta) is convex and piecewise linear: Newton converges monotonically from the right and
+    // terminates once the active set is stable; a first step from the left lands on the right.
+    const double ka = s.k_winkler * s.area;
+    double delta = d0 + (s.warm && s.have_prev ? s.prev_excess : force_n / ka);
+    bool conv = false;
+    for (int it = 0; it < 100; ++it) {
+      int m = 0;
+      const double f = s.WinklerForce(delta, &m);
+      if (std::fabs(f - force_n) <= tol) {
+        conv = true;
+        break;
+      }
+      if (m == 0) {
+        delta = d0 + force_n / ka;  // >= root: at least one cell carries ka (delta - d0)
+        continue;
+      }
+      delta -= (f - force_n) / (ka * m);
+    }
+    s.WinklerPressure(delta);
+    s.prev_excess = delta - d0;
+    return s.Finish(delta, conv, 0, pressure_mpa);
+  }
+
+  // Elastic models: bracketed root find on psi(delta) = F^(2/3) - Ft^(2/3) (close to linear for a
+  // Hertzian F ~ (delta - d0)^(3/2)), each evaluation a PK-CG solve started from the previous one.
+  if (s.warm && s.have_prev)
+    std::copy(s.prev_p.begin(), s.prev_p.end(), s.p.begin());
+  else
+    std::fill(s.p.begin(), s.p.end(), 0.0);
+  int iters = 0;
+  const double target = std::cbrt(force_n * force_n);
+  auto psi = [&](double f) { return std::cbrt(f * f) - target; };
+  double excess;
+  if (s.warm && s.have_prev && s.prev_excess > 0) {
+    excess = s.prev_excess;
+  } else {
+    // Cold guess: a Winkler foundation with the stiffness that matches Hertz, k = 0.6 E*/a_w
+    // (a_w the Winkler contact radius), stiffened by the layer's oedometric modulus.
+    double ell = 0.25 * std::min(s.nx * s.grid.dx_mm, s.ny * s.grid.dy_mm);
+    excess = 0;
+    for (int k = 0; k < 3; ++k) {
+      const double kw = std::max(0.6 * s.estar / ell, s.k_winkler);
+      // Winkler force control with stiffness kw (Newton from the right, as above).
+      const double ka = kw * s.area;
+      double delta = d0 + force_n / ka;
+      int m = 0;
+      for (int it = 0; it < 60; ++it) {
+        double f = 0;
+        m = 0;
+        for (int c = 0; c < s.n; ++c) {
+          const double ic = s.base[c] + delta;
+          if (ic > 0) {
+            f += ic;
+            ++m;
+          }
+        }
+        f *= ka;
+        if (m == 0 || std::fabs(f - force_n) <= 1e-3 * force_n) break;
+        delta -= (f - force_n) / (ka * m);
+      }
+      excess = delta - d0;
+      ell = std::max(std::sqrt(m * s.area / kPi), std::min(s.grid.dx_mm, s.grid.dy_mm));
+    }
+  }
+  // The load-controlled PK iteration solves the force-control problem directly; its mean gap is
+  // the approach. The position-control root find below then only has to confirm (and, if the
+  // CG tolerance left the force off by more than force_rel_tol, polish) it, each evaluation
+  // warm-started from the previous pressure.
+  double delta = s.SolveCgLoad(force_n, d0 + excess, &iters);
+  if (!(delta > d0)) delta = d0 + excess;
+  double lo = d0, psi_lo = -target;  // bracket [lo, hi]
+  double hi = kInf, psi_hi = 0;
+  int side = 0;  // Illinois: which end was kept last
+  bool conv = false, cg_ok = true;
+  for (int ev = 0; ev < 80; ++ev) {
+    cg_ok = s.SolveCg(delta, &iters);
+    const double f = s.Force();
+    if (std::fabs(f - force_n) <= tol) {
+      conv = cg_ok;
+      break;
+    }
+    const double ps = psi(f);
+    if (ps < 0) {
+      lo = delta;
+      psi_lo = ps;
+    } else {
+      hi = delta;
+      psi_hi = ps;
+    }
+    if (!std::isfinite(hi)) {
+      // Not bracketed yet: extrapolate the power law F ~ (delta - d0)^(3/2) through (d0, 0) and
+      // (delta, F), aiming 0.1% past it; doubling (up to 4x) when there is no force yet.
+      const double ex = delta - d0;
+      double next = f > 0 ? 1.001 * ex * std::cbrt(force_n * force_n / (f * f)) : 2 * ex;
+      next = std::clamp(next, 1.0001 * ex, 4 * ex);
+      delta = d0 + next;
+      continue;
+    }
+    // Regula falsi with the Illinois modification: when the same end moves twice in a row,
+    // halve the value kept at the other end.
+    if (ps < 0) {
+      if (side == -1) psi_hi *= 0.5;
+      side = -1;
+    } else {
+      if (side == 1) psi_lo *= 0.5;
+      side = 1;
+    }
+    double next = lo - psi_lo * (hi - lo) / (psi_hi - psi_lo);
+    if (!(next > lo && next < hi)) next = 0.5 * (lo + hi);
+    if (hi - lo <= 1e-15 * std::max(1.0, std::fabs(hi))) break;
+    delta = next;
+  }
+  s.prev_excess = delta - d0;
+  return s.Finish(delta, conv, iters, pressure_mpa);
+}
+
 }  // namespace surfgrind::sim

@@ -1,0 +1,120 @@
+// The contact step on plate workpieces of 0.1 M, 1 M and 4 M surfels, with WINKLER and
+// ELASTIC_LAYER wheels at a 64 x 64 contact grid, and a 10,000-point program.
+//   ./build/release/bench/process_bench --benchmark_counters_tabular=true
+#include <benchmark/benchmark.h>
+
+#include <cmath>
+
+#include "surfgrind/sim/geometry/nurbs.h"
+#include "surfgrind/sim/process/simulation.h"
+
+namespace surfgrind::sim {
+namespace {
+
+struct Plate {
+  std::shared_ptr<const WorkpieceModel> model;
+  double width_mm = 0;
+};
+
+// A square plate of `side` mm at `spacing` mm, uniform 0.2 mm allowance.
+Plate MakePlate(double side, double spacing) {
+  NurbsSurface s;
+  s.knots_u = s.knots_v = {0, 0, 1, 1};
+  s.control_points = {{0, 0, 0}, {side, 0, 0}, {0, side, 0}, {side, side, 0}};
+  const NurbsPatch patch(s, "plate");
+  const SurfacePatch* p = &patch;
+  StockSpec stock;
+  stock.uniform_allowance_mm = 0.2;
+  return {BuildWorkpieceModel(std::span(&p, 1), {spacing, spacing / 2}, stock), side};
+}
+
+const Plate& PlateOf(int64_t surfels_k) {
+  static Plate p100 = MakePlate(79.0, 0.25), p1000 = MakePlate(250.0, 0.25),
+               p4000 = MakePlate(500.0, 0.25);
+  return surfels_k <= 100 ? p100 : surfels_k <= 1000 ? p1000 : p4000;
+}
+
+WheelSpec Wheel(ContactModel m) {
+  WheelSpec w;
+  w.radius_mm = 50;
+  w.width_mm = 25;
+  w.edge_radius_mm = 3;
+  w.youngs_modulus_mpa = 10;
+  w.poisson_ratio = 0.45;
+  w.rubber_thickness_mm = 20;
+  w.model = m;
+  return w;
+}
+
+// Passes back and forth over the plate in the middle, at 20 N and 0.25 mm steps.
+std::vector<ContactPoint> Program(double side, size_t count) {
+  std::vector<PathPoint> path;
+  const double lo = 20, hi = side - 20, y = side / 2;
+  const size_t per_pass = static_cast<size_t>((hi - lo) / 0.25);
+  size_t made = 0;
+  for (int k = 0; made < count; ++k, made += per_pass) {
+    PathPoint a, b;
+    a.p_WC = {k % 2 ? hi : lo, y + (k % 8) * 2.0, 0.2};
+    b.p_WC = {k % 2 ? lo : hi, y + (k % 8) * 2.0, 0.2};
+    a.force_n = b.force_n = 20;
+    path.push_back(a);
+    path.push_back(b);
+  }
+  auto points = Densify(path, {0.25, 0.5});
+  points.resize(std::min(points.size(), count));
+  return points;
+}
+
+void BM_ContactStep(benchmark::State& state) {
+  const ContactModel model = static_cast<ContactModel>(state.range(0));
+  const Plate& plate = PlateOf(state.range(1));
+  SurfelState s = MakeSurfelState(*plate.model);
+  ProcessSpec process;
+  ProcessSimulation sim(*plate.model, s, Wheel(model), process);
+  const auto points = Program(plate.width_mm, 4000);
+  size_t k = 0;
+  for (auto _ : state) {
+    benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
+    ++k;
+  }
+  state.SetItemsProcessed(static_cast<int64_t>(k));
+  state.counters["surfels"] = static_cast<double>(plate.model->size());
+}
+BENCHMARK(BM_ContactStep)
+    ->ArgNames({"model", "kilosurfels"})
+    ->Args({static_cast<int>(ContactModel::kWinkler), 100})
+    ->Args({static_cast<int>(ContactModel::kWinkler), 1000})
+    ->Args({static_cast<int>(ContactModel::kWinkler), 4000})
+    ->Args({static_cast<int>(ContactModel::kElasticLayer), 100})
+    ->Args({static_cast<int>(ContactModel::kElasticLayer), 1000})
+    ->Args({static_cast<int>(ContactModel::kElasticLayer), 4000})
+    ->Unit(benchmark::kMicrosecond)
+    ->UseRealTime();
+
+void BM_Program10k(benchmark::State& state) {
+  const ContactModel model = static_cast<ContactModel>(state.range(0));
+  const Plate& plate = PlateOf(1000);
+  const auto points = Program(plate.width_mm, 10000);
+  for (auto _ : state) {
+    state.PauseTiming();
+    SurfelState s = MakeSurfelState(*plate.model);
+    state.ResumeTiming();
+    ProcessSpec process;
+    ProcessSimulation sim(*plate.model, s, Wheel(model), process);
+    for (size_t k = 0; k < points.size(); ++k) sim.Step(points[k], static_cast<int>(k));
+    benchmark::DoNotOptimize(sim.removed_volume_mm3());
+  }
+  state.counters["points"] = static_cast<double>(points.size());
+}
+BENCHMARK(BM_Program10k)
+    ->ArgName("model")
+    ->Arg(static_cast<int>(ContactModel::kWinkler))
+    ->Arg(static_cast<int>(ContactModel::kElasticLayer))
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime()
+    ->Iterations(1);
+
+}  // namespace
+}  // namespace surfgrind::sim
+
+BENCHMARK_MAIN();
