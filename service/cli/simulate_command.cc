@@ -189,10 +189,12 @@ int RunSimulate(const SimulateOptions& o) {
           100 * a.area_share(sim::ErrorClass::kGouge));
     }
     if (o.snapshot_every > 0 && (k + 1) % static_cast<size_t>(o.snapshot_every) == 0) {
+      simulation.FlushNormals();
       sim::WriteErrorMapPng(out / "snapshots" / (std::to_string(k + 1) + ".png"), *model, state,
                             band);
     }
   }
+  simulation.FlushNormals();
   const double simulate_ms = Ms(t0);
 
   t0 = Clock::now();

@@ -14,7 +14,9 @@
 #include <cstdlib>
 #include <new>
 
-// Counting allocator for the no-allocation check (this test binary only).
+// Counting allocator for the no-allocation check (this test binary only). GCC cannot see that
+// these replace the global operators, and warns that malloc'ed memory is freed by delete.
+#pragma GCC diagnostic ignored "-Wmismatched-new-delete"
 static std::atomic<size_t> g_allocations{0};
 void* operator new(size_t n) {
   ++g_allocations;
@@ -53,7 +55,9 @@ TEST(SurfelIndex, FindsEverySurfelThatABruteForceScanFindsEvenAfterTheyMove) {
         const Eigen::Vector3f p = s.DisplacedPoint(*m, i);
         const bool inside =
             (p.array() >= (c - half).array()).all() && (p.array() <= (c + half).array()).all();
-        if (inside) ASSERT_TRUE(in[i]) << "round " << round << " surfel " << i;
+        if (inside) {
+          ASSERT_TRUE(in[i]) << "round " << round << " surfel " << i;
+        }
       }
     }
     // Grind a cap down by 0.3 mm in steps, as contact points would; the index follows.
@@ -61,11 +65,11 @@ TEST(SurfelIndex, FindsEverySurfelThatABruteForceScanFindsEvenAfterTheyMove) {
       for (size_t i = 0; i < m->size(); ++i) {
         if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.03f * (round + 1);
       }
-      index.NoteMove(0.03 * (round + 1));
+      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
       index.Refresh(s);
     }
   }
-  EXPECT_GE(index.rebuilds(), 1);  // 1.8 mm of moves through 2 mm cells
+  EXPECT_GE(index.rebuilds(), 1);  // 1.8 mm of moves through 2 mm cells: past half a cell
 }
 
 TEST(Gridding, ShepardGridsAParaboloidsPeakAndVolumeWithinOnePercent) {

@@ -43,7 +43,7 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
       process_(process),
       grid_(MakeGrid(wheel, process)),
       solver_(wheel, grid_),
-      index_(model, state, std::max(1.0, 4 * SpacingEstimate(model))) {
+      index_(model, state, std::max(2.0, 8 * SpacingEstimate(model))) {
   const double h = SpacingEstimate(model);
   gridding_radius_mm_ = std::max({grid_.dx_mm, grid_.dy_mm, 1.5 * h});
   const size_t cells = static_cast<size_t>(grid_.nx) * grid_.ny;
@@ -53,6 +53,8 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   mask_.assign(cells, 0);
   gridding_.cell_start.assign(cells + 1, 0);
   gridding_.cursor.reserve(cells);
+  gridding_.wsum.reserve(cells);
+  gridding_.zsum.reserve(cells);
   first_touch_.assign(model.size(), -1);
   last_touch_.assign(model.size(), -1);
   trace_.grid = grid_;
@@ -66,10 +68,20 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   local_p_.reserve(expected);
   changed_.reserve(expected);
   gridding_.cell_ids.reserve(expected);
-  normal_scratch_.reserve(8 * expected);
+  dirty_flag_.assign(model.size(), 0);
+  dirty_.reserve(std::min(model.size(), 4 * kNormalBatch * expected / 8 + expected));
+  normal_scratch_.reserve(5 * dirty_.capacity() + 64);
+  normal_stamp_.stamp.assign(model.size(), 0);
 }
 
 ProcessSimulation::~ProcessSimulation() = default;
+
+void ProcessSimulation::FlushNormals() {
+  UpdateDisplacedNormals(model_, state_, dirty_, normal_scratch_, normal_stamp_);
+  for (uint32_t i : dirty_) dirty_flag_[i] = 0;
+  dirty_.clear();
+  steps_since_flush_ = 0;
+}
 
 double ProcessSimulation::belt_factor() const {
   double e = 0;
@@ -81,6 +93,47 @@ double ProcessSimulation::belt_factor() const {
 void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& grid_,
                 const GriddingParams& params, GriddingScratch& scratch, std::span<float> height_,
                 std::span<uint8_t> mask_) {
+  if (params.method == Gridding::kShepard) {
+    // Scatter: each point adds its weight to the cells whose centre lies within the radius
+    // (about pi r^2 / (dx dy) cells), rather than each cell gathering from its neighbourhood.
+    const int nx = grid_.nx, ny = grid_.ny;
+    const size_t cells = static_cast<size_t>(nx) * ny;
+    scratch.wsum.assign(cells, 0.0f);
+    scratch.zsum.assign(cells, 0.0f);
+    const float r = static_cast<float>(params.radius_mm), r2 = r * r;
+    const float inv_dx = static_cast<float>(1.0 / grid_.dx_mm);
+    const float inv_dy = static_cast<float>(1.0 / grid_.dy_mm);
+    const float x0 = static_cast<float>(grid_.x0_mm), y0 = static_cast<float>(grid_.y0_mm);
+    const float dx = static_cast<float>(grid_.dx_mm), dy = static_cast<float>(grid_.dy_mm);
+    for (const Eigen::Vector3f& q : points_C) {
+      const int i0 = std::max(0, static_cast<int>(std::ceil((q.x() - r - x0) * inv_dx - 0.5f)));
+      const int i1 =
+          std::min(nx - 1, static_cast<int>(std::floor((q.x() + r - x0) * inv_dx - 0.5f)));
+      const int j0 = std::max(0, static_cast<int>(std::ceil((q.y() - r - y0) * inv_dy - 0.5f)));
+      const int j1 =
+          std::min(ny - 1, static_cast<int>(std::floor((q.y() + r - y0) * inv_dy - 0.5f)));
+      for (int j = j0; j <= j1; ++j) {
+        const float ddy = q.y() - (y0 + (j + 0.5f) * dy);
+        float* ws = &scratch.wsum[static_cast<size_t>(nx) * j];
+        float* zs = &scratch.zsum[static_cast<size_t>(nx) * j];
+        for (int i = i0; i <= i1; ++i) {
+          const float ddx = q.x() - (x0 + (i + 0.5f) * dx);
+          const float d2 = ddx * ddx + ddy * ddy;
+          if (d2 > r2) continue;
+          // Shepard, power 2; the floor (1e-6 mm)^2 makes a point on a centre dominate it.
+          const float w = 1.0f / (d2 + 1e-12f);
+          ws[i] += w;
+          zs[i] += w * q.z();
+        }
+      }
+    }
+    for (size_t c = 0; c < cells; ++c) {
+      const bool any = scratch.wsum[c] > 0;  // no point near: masked, never extrapolated
+      mask_[c] = any ? 1 : 0;
+      height_[c] = any ? scratch.zsum[c] / scratch.wsum[c] : 0.0f;
+    }
+    return;
+  }
   std::vector<uint32_t>& cell_start_ = scratch.cell_start;
   std::vector<uint32_t>& cell_ids_ = scratch.cell_ids;
   const std::span<const Eigen::Vector3f> local_p_ = points_C;
@@ -199,7 +252,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     const Eigen::Vector3f q = R_CW * (state_.DisplacedPoint(model_, i) - p_WC);
     if (std::abs(q.x()) > hx || std::abs(q.y()) > hy || std::abs(q.z()) > hz) continue;
     if (!std::isfinite(state_.d_mm[i])) continue;  // no stock: nothing to grind
-    if (state_.n_WD[i].dot(z_C) < 0.2f) continue;  // faces away from the wheel
+    if (model_.n_W[i].dot(z_C) < 0.2f) continue;   // faces away from the wheel
     local_.push_back(i);
     local_p_.push_back(q);
   }
@@ -276,14 +329,24 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     removed += dd * model_.area_mm2[i];
     deepest = std::max(deepest, dd);
     changed_.push_back(i);
+    index_.NoteMove(i, state_.d_mm[i]);
     if (first_touch_[i] < 0) first_touch_[i] = index;
     last_touch_[i] = index;
   }
   out.removed_mm3 = removed;
   removed_mm3_ += removed;
   time_s_ += cp.dwell_s;
-  UpdateDisplacedNormals(model_, state_, changed_, normal_scratch_);
-  index_.NoteMove(deepest);
+  // Displaced normals are not needed inside a step; they are brought up to date in batches,
+  // each affected surfel once per batch (a surfel stays under the wheel for many steps).
+  for (uint32_t i : changed_) {
+    if (!dirty_flag_[i]) {
+      dirty_flag_[i] = 1;
+      dirty_.push_back(i);
+    }
+  }
+  if (++steps_since_flush_ >= kNormalBatch || dirty_.size() + changed_.size() > dirty_.capacity()) {
+    FlushNormals();
+  }
   index_.Refresh(state_);
   if (options.trace) {
     trace_.penetration_mm.resize(cells);

@@ -33,6 +33,7 @@ SurfelIndex::SurfelIndex(const WorkpieceModel& model, const SurfelState& state, 
   mask_ = slots - 1;
   ids_.resize(model.size());
   surfel_key_.resize(model.size());
+  d_build_.resize(model.size());
   Build(state);
 }
 
@@ -79,11 +80,12 @@ void SurfelIndex::Build(const SurfelState& state) {
     const int64_t slot = Find(surfel_key_[i]);
     ids_[end_[slot]++] = static_cast<uint32_t>(i);
   }
+  std::copy(state.d_mm.begin(), state.d_mm.end(), d_build_.begin());
   moved_mm_ = 0;
 }
 
 void SurfelIndex::Refresh(const SurfelState& state) {
-  if (moved_mm_ > 0.25 * cell_mm_) {
+  if (moved_mm_ > 0.5 * cell_mm_) {
     Build(state);
     ++rebuilds_;
   }

@@ -92,4 +92,35 @@ void UpdateDisplacedNormals(const WorkpieceModel& model, SurfelState& state,
   for (uint32_t i : scratch) state.n_WD[i] = DisplacedNormal(model, state, i);
 }
 
+void UpdateDisplacedNormals(const WorkpieceModel& model, SurfelState& state,
+                            std::span<const uint32_t> changed, std::vector<uint32_t>& scratch,
+                            NormalStamps& stamps) {
+  if (stamps.stamp.size() != model.size()) {
+    stamps.stamp.assign(model.size(), 0);
+    stamps.epoch = 0;
+  }
+  if (++stamps.epoch == 0) {  // wrapped: clear and start again
+    std::fill(stamps.stamp.begin(), stamps.stamp.end(), 0);
+    stamps.epoch = 1;
+  }
+  const uint32_t epoch = stamps.epoch;
+  scratch.clear();
+  auto add = [&](uint32_t i) {
+    if (stamps.stamp[i] == epoch) return;
+    stamps.stamp[i] = epoch;
+    scratch.push_back(i);
+  };
+  for (uint32_t i : changed) {
+    add(i);
+    for (int32_t j : model.neighbours[i]) {
+      if (j >= 0) add(static_cast<uint32_t>(j));
+    }
+    for (uint32_t k = model.extra_dependents_offset[i]; k < model.extra_dependents_offset[i + 1];
+         ++k) {
+      add(model.extra_dependents[k]);
+    }
+  }
+  for (uint32_t i : scratch) state.n_WD[i] = DisplacedNormal(model, state, i);
+}
+
 }  // namespace surfgrind::sim

@@ -79,6 +79,7 @@ struct GriddingParams {
 };
 struct GriddingScratch {
   std::vector<uint32_t> cell_start, cell_ids, cursor;
+  std::vector<float> wsum, zsum;
 };
 void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& grid,
                 const GriddingParams& params, GriddingScratch& scratch, std::span<float> height_mm,
@@ -94,6 +95,10 @@ class ProcessSimulation {
   // Simulates one contact point. Allocates nothing once the buffers have grown to the largest
   // contact seen (the first steps may grow them).
   ContactPointResult Step(const ContactPoint& cp, int index, const StepOptions& options = {});
+
+  // Brings every displaced normal up to date (Eq. 4). Steps do it in batches; call this before
+  // reading n_WD (outputs, snapshots).
+  void FlushNormals();
 
   const ContactTrace& last_trace() const { return trace_; }
   double removed_volume_mm3() const { return removed_mm3_; }
@@ -121,6 +126,11 @@ class ProcessSimulation {
   std::vector<float> height_, pressure_, removal_;
   std::vector<uint8_t> mask_;
   std::vector<int32_t> first_touch_, last_touch_;
+  NormalStamps normal_stamp_;
+  static constexpr int kNormalBatch = 32;
+  std::vector<uint32_t> dirty_;
+  std::vector<uint8_t> dirty_flag_;
+  int steps_since_flush_ = 0;
   ContactTrace trace_;
 };
 

@@ -5,7 +5,8 @@
 // Updating as points move: grinding moves displaced points only along their normals, and only
 // by the removed depth. The index records the largest such move since it was built; queries are
 // inflated by it, so a moved surfel is still found, and the index rebuilds itself (into its own
-// buffers, allocating nothing) once the move exceeds a quarter of a cell.
+// buffers, allocating nothing) once the move exceeds half a cell. A rebuild is O(n), but moves are
+// bounded by the depth ground away, so it is rare (never, on a finishing pass).
 #pragma once
 
 #include <Eigen/Core>
@@ -21,10 +22,13 @@ class SurfelIndex {
   // cell_mm: the cell edge; a few times the surfel spacing works well.
   SurfelIndex(const WorkpieceModel& model, const SurfelState& state, double cell_mm);
 
-  // Call once per step with the largest lowering of any surfel in that step; the sum bounds
-  // how far any surfel has moved since the index was built.
-  void NoteMove(double depth_mm) { moved_mm_ += depth_mm; }
-  // Rebuilds if the moves since the last build exceed a quarter cell. Allocates nothing.
+  // Call after surfel i was lowered to d_mm: the index keeps the largest move of any surfel
+  // since it was built (grinding removes tenths of a millimetre, so this stays small).
+  void NoteMove(uint32_t i, float d_mm) {
+    const double moved = static_cast<double>(d_build_[i]) - d_mm;
+    if (moved > moved_mm_) moved_mm_ = moved;
+  }
+  // Rebuilds if a surfel moved more than half a cell since the last build. Allocates nothing.
   void Refresh(const SurfelState& state);
 
   // Appends to `out` the ids of all surfels whose displaced point may lie in the box [lo, hi]
@@ -51,6 +55,7 @@ class SurfelIndex {
   std::vector<uint32_t> begin_, end_;
   std::vector<uint32_t> ids_;
   std::vector<uint64_t> surfel_key_;  // scratch for the build
+  std::vector<float> d_build_;        // each surfel's displacement when the index was built
   uint64_t mask_ = 0;
 };
 

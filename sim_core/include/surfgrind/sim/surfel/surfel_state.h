@@ -40,4 +40,14 @@ void ComputeDisplacedNormals(const WorkpieceModel& model, SurfelState& state);
 void UpdateDisplacedNormals(const WorkpieceModel& model, SurfelState& state,
                             std::span<const uint32_t> changed, std::vector<uint32_t>& scratch);
 
+// The same, computing each affected normal once: `stamps` marks the surfels done in this call
+// (sized to the model on first use, then reused; allocation-free after that).
+struct NormalStamps {
+  std::vector<uint32_t> stamp;
+  uint32_t epoch = 0;
+};
+void UpdateDisplacedNormals(const WorkpieceModel& model, SurfelState& state,
+                            std::span<const uint32_t> changed, std::vector<uint32_t>& scratch,
+                            NormalStamps& stamps);
+
 }  // namespace surfgrind::sim
