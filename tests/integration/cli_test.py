@@ -202,6 +202,70 @@ class StepDesign(Workdir):
         self.assertLess(worst, 1e-3)
 
 
+class Simulate(Workdir):
+    def test_plate_pass_removes_hammanns_volume_and_is_rejected_for_undercut(self):
+        out = os.path.join(self.dir, "out")
+        res = run_cli("simulate", os.path.join(ARGS.source, "examples/plate_pass.json"), "--out", out,
+                      "--trace", "0,120", "--snapshot-every", "100")
+        self.assertEqual(res.returncode, 0, res.stderr)
+        with open(os.path.join(out, "result.json")) as f:
+            r = json.load(f)
+        # Hammann over a straight pass: C_A K_A k_t V_b F L / V_w, V_b = 20 m/s = 20000 mm/s.
+        expected = 2.5e-5 * 1.0 * 1.0 * 20000 * 20 * 60 / 10
+        self.assertAlmostEqual(r["removedVolumeMm3"], expected, delta=0.01 * expected)
+        self.assertEqual(r["verdict"], "REJECTED")  # one pass cannot take 0.2 mm off the plate
+        self.assertTrue(any("undercut" in reason for reason in r["reasons"]))
+        self.assertEqual(int(r["contactPoints"]), 241)  # 60 mm at the default 0.25 mm step
+        force = r["forces"][0]
+        self.assertAlmostEqual(force["minN"], 20, delta=2e-5)
+        self.assertAlmostEqual(force["maxN"], 20, delta=2e-5)
+        self.assertGreaterEqual(len(r["problemRegions"]), 1)
+        for k in ("0", "120"):
+            with open(os.path.join(out, "trace", k + ".csv")) as f:
+                header = f.readline().strip()
+                rows = f.readlines()
+            self.assertEqual(header, "x_mm,y_mm,penetration_mm,pressure_mpa,removal_mm")
+            self.assertEqual(len(rows), 64 * 64)
+            self.assertTrue(os.path.exists(os.path.join(out, "trace", k + ".png")))
+        # Force balance in the trace: the pressures integrate to the programmed 20 N.
+        cells = [list(map(float, row.split(","))) for row in rows]
+        dx = abs(cells[1][0] - cells[0][0])
+        dy = abs(cells[64][1] - cells[0][1])
+        force_from_trace = sum(c[3] for c in cells if c[3] == c[3]) * dx * dy
+        self.assertAlmostEqual(force_from_trace, 20.0, delta=0.01)
+        self.assertTrue(os.path.exists(os.path.join(out, "snapshots", "100.png")))
+        self.assertTrue(os.path.exists(os.path.join(out, "surfels.ply")))
+        self.assertTrue(os.path.exists(os.path.join(out, "error_map.png")))
+
+    def test_bad_programs_name_the_field(self):
+        with open(os.path.join(ARGS.source, "examples/plate_pass.json")) as f:
+            base = json.load(f)
+
+        def with_point(**changes):
+            job = json.loads(json.dumps(base))
+            job["program"]["paths"][0]["points"][1].update(changes)
+            return job
+
+        cases = [
+            (with_point(feedMmPerS=0), "program.paths[0].points[1].feedMmPerS"),
+            (with_point(forceN=-1), "program.paths[0].points[1].forceN"),
+            (with_point(orientation={"w": 0.5, "x": 0, "y": 0, "z": 0}),
+             "program.paths[0].points[1].orientation"),
+            (with_point(positionMm={"x": 80, "y": 25, "z": 900}), "program.paths[0].points[1].positionMm"),
+        ]
+        empty = json.loads(json.dumps(base))
+        empty["program"]["paths"][0]["points"] = []
+        cases.append((empty, "program.paths[0].points"))
+        for job, field in cases:
+            res, _ = self.model_sim(job)
+            self.assertEqual(res.returncode, 3, res.stderr)
+            self.assertIn(field, res.stderr)
+
+    def model_sim(self, job):
+        out = os.path.join(self.dir, "out")
+        return run_cli("simulate", self.job(job), "--out", out), out
+
+
 class BadInput(Workdir):
     def expect_error(self, job, code, *needles):
         res, out = self.model(job)

@@ -44,6 +44,9 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
       grid_(MakeGrid(wheel, process)),
       solver_(wheel, grid_),
       index_(model, state, std::max(2.0, 8 * SpacingEstimate(model))) {
+  // Consecutive contact points are alike: start each solve from the last one (measured to save
+  // 5-25 % of the solve time, docs/PERFORMANCE.md).
+  solver_.set_warm_start(true);
   const double h = SpacingEstimate(model);
   gridding_radius_mm_ = std::max({grid_.dx_mm, grid_.dy_mm, 1.5 * h});
   const size_t cells = static_cast<size_t>(grid_.nx) * grid_.ny;
