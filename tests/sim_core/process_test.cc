@@ -252,5 +252,97 @@ TEST(Process, SteppingAContactPointAllocatesNothing) {
   EXPECT_EQ(allocations, 0u);
 }
 
+namespace {
+
+// A cylinder of radius r along x (x in [0, length]), its top line at z = r: the half facing +z.
+NurbsSurface CylinderAlongX(double r, double length) {
+  const testing::Arc a = testing::CircleArc(r, 2, 0);  // from +x around to -x in the (y, z) plane
+  NurbsSurface s;
+  s.degree_u = 1;
+  s.degree_v = 2;
+  s.count_u = 2;
+  s.count_v = static_cast<int>(a.points.size());
+  s.knots_u = {0, 0, 1, 1};
+  s.knots_v = a.knots;
+  for (size_t j = 0; j < a.points.size(); ++j) {
+    for (double x : {0.0, length}) {
+      // The arc's (x, y) become (y, z): from (r, 0) over (0, r) to (-r, 0).
+      s.control_points.emplace_back(x, a.points[j].x(), a.points[j].y());
+      s.weights.push_back(a.weights[j]);
+    }
+  }
+  s.reverse_normal = false;
+  return s;
+}
+
+}  // namespace
+
+// Returns the largest deviation of the cross-profile from the closed form, relative to its peak.
+double CrossProfileDeviation(Gridding gridding) {
+  // A wheel of R = 50 on a cylinder of radius 50 across it: the gap is (x^2 + y^2) / (2 * 50), a
+  // circular paraboloid, so the pressure is Hertz's p0 sqrt(1 - r^2/a^2). A straight pass at feed
+  // V_w removes depth(y) = C_A K_A V_b / V_w * integral p dx = C V_b / V_w * p0 (pi / 2) (a^2 -
+  // y^2) / a.
+  const double R = 50, F = 20, E = 10, nu = 0.45, feed = 10, vb = 20000, ca = 2.5e-7;
+  NurbsSurface cyl = CylinderAlongX(R, 100);
+  // Make sure the normal points out of the cylinder (+z on the top line).
+  {
+    const SurfaceDerivatives d = EvaluateNurbs(cyl, 0.5, 0.5);
+    if (d.du.cross(d.dv).z() < 0) cyl.reverse_normal = true;
+  }
+  const auto m = Build(cyl, 0.2, 0.2);
+  SurfelState state = MakeSurfelState(*m);
+  WheelSpec wheel;
+  wheel.radius_mm = R;
+  wheel.width_mm = 25;
+  wheel.edge_radius_mm = 3;
+  wheel.youngs_modulus_mpa = E;
+  wheel.poisson_ratio = nu;
+  wheel.model = ContactModel::kHalfSpace;
+  ProcessSpec process;
+  process.removal_coefficient_mm2_per_n = ca;  // tiny: the pass must not change the geometry
+  process.belt_speed_mm_s = vb;
+  process.grid_nx = 96;
+  process.grid_ny = 96;
+  process.gridding = gridding;
+  process.half_length_mm = 8;
+  ProcessSimulation sim(*m, state, wheel, process);
+  std::vector<PathPoint> path(2);
+  for (int k = 0; k < 2; ++k) {
+    path[k].p_WC = Eigen::Vector3d(38 + 24 * k, 0, R + 0.2);
+    path[k].force_n = F;
+    path[k].feed_mm_s = feed;
+  }
+  for (const ContactPoint& cp : Densify(path, {0.2, 0.5})) sim.Step(cp, 0);
+  sim.FlushNormals();
+  const double es = E / (1 - nu * nu);
+  const double a = std::cbrt(3 * F * R / (4 * es));  // the gap is (x^2 + y^2) / 2R: a sphere of R
+  const double p0 = 3 * F / (2 * M_PI * a * a);
+  const double k = ca * vb / feed;
+  // Compare the profile across the pass at x = 50, on the surfels nearest that section.
+  double worst = 0;
+  int compared = 0;
+  for (size_t i = 0; i < m->size(); ++i) {
+    const Eigen::Vector3f p = m->p_WB[i];
+    if (std::abs(p.x() - 50) > 0.11 || p.z() < 0) continue;
+    const double y = p.y();
+    if (std::abs(y) > 0.8 * a) continue;
+    const double depth = 0.2 - state.d_mm[i];
+    const double expected = k * p0 * M_PI / 2 * (a * a - y * y) / a;
+    worst = std::max(worst, std::abs(depth - expected) / (k * p0 * M_PI / 2 * a));
+    ++compared;
+  }
+  EXPECT_GT(compared, 10);
+  return worst;
+}
+
+TEST(Process, CrossProfileOfAParaboloidContactMatchesHertzTimesHammann) {
+  // Kriging (an exact interpolator with a linear variogram) follows the curved surface closely.
+  EXPECT_LT(CrossProfileDeviation(Gridding::kKriging), 0.03);
+  // Shepard's weights flatten the gridded height around each surfel (IDW's flat spots), and the
+  // stiff contact turns that stair into a ripple of a few percent across the pass.
+  EXPECT_LT(CrossProfileDeviation(Gridding::kShepard), 0.08);
+}
+
 }  // namespace
 }  // namespace surfgrind::sim
