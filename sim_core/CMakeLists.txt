@@ -18,6 +18,7 @@ add_library(surfgrind_sim_core STATIC
   src/path/pose.cc
   src/process/surfel_index.cc
   src/process/simulation.cc
+  src/process/fixture_check.cc
 )
 add_library(surfgrind::sim_core ALIAS surfgrind_sim_core)
 target_include_directories(surfgrind_sim_core PUBLIC include PRIVATE src)

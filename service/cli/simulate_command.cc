@@ -17,6 +17,7 @@
 #include "surfgrind/sim/io/atomic_file.h"
 #include "surfgrind/sim/io/error_map.h"
 #include "surfgrind/sim/io/ply_writer.h"
+#include "surfgrind/sim/process/fixture_check.h"
 #include "surfgrind/sim/process/simulation.h"
 
 namespace surfgrind::cli {
@@ -118,6 +119,8 @@ int RunSimulate(const SimulateOptions& o) {
 
   t0 = Clock::now();
   sim::ProcessSimulation simulation(*model, state, cell.wheel, cell.process);
+  // Fixtures are sampled at a quarter of the face width, at most 1 mm apart.
+  const sim::FixtureCheck fixtures(cell.fixtures, std::min(1.0, 0.25 * cell.wheel.width_mm));
   std::vector<double> fmin(program.paths.size(), INFINITY), fmax(program.paths.size(), 0),
       fsum(program.paths.size(), 0);
   std::vector<uint32_t> fcount(program.paths.size(), 0);
@@ -144,8 +147,16 @@ int RunSimulate(const SimulateOptions& o) {
       w->set_contact_point(idx);
       w->set_what("a non-finite force or removal");
     }
+    const sim::FixtureCheck::Hit fixture_hit =
+        fixtures.Check(points[k].q_WC, points[k].p_WC, cell.wheel, r.approach_mm);
+    if (fixture_hit.points > 0) {
+      auto* w = result.add_warnings();
+      w->set_contact_point(idx);
+      w->set_what("collision with fixture '" + cell.fixture_names[fixture_hit.fixture] +
+                  "': " + std::to_string(fixture_hit.points) + " of its points inside the wheel");
+    }
+    if (r.collision_surfels > 0 || fixture_hit.points > 0) ++collisions;
     if (r.collision_surfels > 0) {
-      ++collisions;
       auto* w = result.add_warnings();
       w->set_contact_point(idx);
       w->set_what("collision: " + std::to_string(r.collision_surfels) +

@@ -237,6 +237,25 @@ class Simulate(Workdir):
         self.assertTrue(os.path.exists(os.path.join(out, "surfels.ply")))
         self.assertTrue(os.path.exists(os.path.join(out, "error_map.png")))
 
+    def test_a_clamp_in_the_wheels_way_is_a_collision_that_rejects(self):
+        with open(os.path.join(ARGS.source, "examples/plate_pass.json")) as f:
+            job = json.load(f)
+        # A 10 x 10 x 5 mm clamp at x 85..95: the wheel at the pass end (x = 80) reaches x = 101.
+        x0, x1, y0, y1, z0, z1 = 85, 95, 20, 30, 0, 5
+        v = [(x1 if k & 1 else x0, y1 if k & 2 else y0, z1 if k & 4 else z0) for k in range(8)]
+        faces = [(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1),
+                 (2, 3, 7), (2, 7, 6), (0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3)]
+        write_binary_stl(os.path.join(self.dir, "clamp.stl"), [tuple(v[i] for i in f) for f in faces])
+        job["cell"]["fixtures"] = [{"name": "clamp", "meshFile": "clamp.stl"}]
+        res, out = self.model_sim(job)
+        self.assertEqual(res.returncode, 0, res.stderr)
+        with open(os.path.join(out, "result.json")) as f:
+            r = json.load(f)
+        self.assertGreater(int(r["collisionPoints"]), 0)
+        self.assertTrue(any("fixture 'clamp'" in w["what"] for w in r["warnings"]))
+        self.assertTrue(any("collide" in reason for reason in r["reasons"]))
+        self.assertEqual(r["verdict"], "REJECTED")
+
     def test_bad_programs_name_the_field(self):
         with open(os.path.join(ARGS.source, "examples/plate_pass.json")) as f:
             base = json.load(f)

@@ -1,5 +1,6 @@
 // The process simulation against independent truth: a brute-force localisation, an analytic
 // test field for the gridding, and Hammann's closed form for the removal of a straight pass.
+#include "surfgrind/sim/process/fixture_check.h"
 #include "surfgrind/sim/process/simulation.h"
 
 #include <gtest/gtest.h>
@@ -342,6 +343,36 @@ TEST(Process, CrossProfileOfAParaboloidContactMatchesHertzTimesHammann) {
   // Shepard's weights flatten the gridded height around each surfel (IDW's flat spots), and the
   // stiff contact turns that stair into a ripple of a few percent across the pass.
   EXPECT_LT(CrossProfileDeviation(Gridding::kShepard), 0.08);
+}
+
+// A box [x0, x1] x [y0, y1] x [z0, z1] as 12 triangles.
+TriangleMesh Box(double x0, double x1, double y0, double y1, double z0, double z1) {
+  TriangleMesh m;
+  for (int k = 0; k < 8; ++k) {
+    m.vertices_mm.emplace_back(k & 1 ? x1 : x0, k & 2 ? y1 : y0, k & 4 ? z1 : z0);
+  }
+  m.triangles = {{0, 1, 3}, {0, 3, 2}, {4, 6, 7}, {4, 7, 5}, {0, 4, 5}, {0, 5, 1},
+                 {2, 3, 7}, {2, 7, 6}, {0, 2, 6}, {0, 6, 4}, {1, 5, 7}, {1, 7, 3}};
+  return m;
+}
+
+TEST(FixtureCheck, FindsAClampInsideTheWheelAndNothingBesideIt) {
+  WheelSpec wheel;  // R 50, width 25
+  // The wheel on the plate at x = 80 (contact at z = 0.2, pressed 0.1 mm in: centre at z = 50.1)
+  // reaches x = 80 +- sqrt(50^2 - 45.1^2) = 80 +- 21.6 mm at the height z = 5 of a clamp's top.
+  const TriangleMesh fixtures[] = {Box(105, 115, 20, 30, 0, 5), Box(85, 95, 20, 30, 0, 5),
+                                   Box(85, 95, 40, 50, 0, 5)};
+  const Eigen::Quaterniond q = Eigen::Quaterniond::Identity();
+  const FixtureCheck near_only(std::span(fixtures + 1, 1), 1.0);
+  const FixtureCheck far_only(std::span(fixtures, 1), 1.0);
+  const FixtureCheck beside_only(std::span(fixtures + 2, 1), 1.0);
+  EXPECT_GT(near_only.Check(q, {80, 25, 0.2}, wheel, 0.1).points, 0);
+  EXPECT_EQ(far_only.Check(q, {80, 25, 0.2}, wheel, 0.1).points, 0);  // starts past 101.6
+  EXPECT_EQ(beside_only.Check(q, {80, 25, 0.2}, wheel, 0.1).points,
+            0);  // y 40..50: beside the face
+  const FixtureCheck all(fixtures, 1.0);
+  const FixtureCheck::Hit hit = all.Check(q, {80, 25, 0.2}, wheel, 0.1);
+  EXPECT_EQ(hit.fixture, 1);
 }
 
 }  // namespace
