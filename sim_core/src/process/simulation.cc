@@ -24,6 +24,15 @@ ContactGrid MakeGrid(const WheelSpec& wheel, const ProcessSpec& p) {
 }
 
 // The typical surfel spacing: sqrt(2) times the median grid-surfel radius (half a cell diagonal).
+// A relative pressure change of 1e-6 per iteration is far below what the removal resolves (the
+// force is still met to 1e-6 by the root find); it saves about a quarter of the CG iterations
+// against the solver's 1e-8 default (docs/PERFORMANCE.md).
+ContactSolverOptions SolverOptions() {
+  ContactSolverOptions o;
+  o.tolerance = 1e-6;
+  return o;
+}
+
 double SpacingEstimate(const WorkpieceModel& m) {
   std::vector<float> r;
   const size_t step = std::max<size_t>(1, m.grid_surfel_count / 4096);
@@ -42,7 +51,7 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
       wheel_(wheel),
       process_(process),
       grid_(MakeGrid(wheel, process)),
-      solver_(wheel, grid_),
+      solver_(wheel, grid_, SolverOptions()),
       index_(model, state, std::max(2.0, 8 * SpacingEstimate(model))) {
   // Consecutive contact points are alike: start each solve from the last one (measured to save
   // 5-25 % of the solve time, docs/PERFORMANCE.md).
