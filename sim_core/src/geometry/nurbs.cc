@@ -361,8 +361,8 @@ std::vector<std::vector<Eigen::Vector2d>> NurbsPatch::BoundaryPolylines(double m
     Eigen::AlignedBox3d box;
     for (const auto& c : s_.control_points) box.extend(c);
     if (length <= 1e-9 * (1.0 + box.diagonal().norm())) continue;  // a pole: no boundary curve
-    const int segments = static_cast<int>(
-        std::clamp(std::ceil(length / std::max(max_step_mm, 1e-9)), 1.0, 1e6));
+    const int segments =
+        static_cast<int>(std::clamp(std::ceil(length / std::max(max_step_mm, 1e-9)), 1.0, 1e6));
     std::vector<Eigen::Vector2d> line(segments + 1);
     for (int k = 0; k <= segments; ++k) {
       line[k] = corners[e] + (corners[e + 1] - corners[e]) * (static_cast<double>(k) / segments);

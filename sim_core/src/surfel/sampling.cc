@@ -138,28 +138,26 @@ struct PatchGrid {
   std::vector<uint8_t> pole;   // grid index -> 1 where the sample is a merged pole
 };
 
+// Applies f to every per-surfel array that the sampler fills (all but d0_mm).
+template <class F>
+void ForEachSampledArray(WorkpieceModel& m, F&& f) {
+  f(m.p_WB);
+  f(m.n_W);
+  f(m.area_mm2);
+  f(m.patch_id);
+  f(m.t_u);
+  f(m.t_v);
+  f(m.neighbours);
+  f(m.radius_mm);
+  f(m.kind);
+}
+
 void Reserve(WorkpieceModel& m, size_t n) {
-  m.p_WB.reserve(n);
-  m.n_W.reserve(n);
-  m.area_mm2.reserve(n);
-  m.patch_id.reserve(n);
-  m.t_u.reserve(n);
-  m.t_v.reserve(n);
-  m.neighbours.reserve(n);
-  m.radius_mm.reserve(n);
-  m.kind.reserve(n);
+  ForEachSampledArray(m, [n](auto& a) { a.reserve(n); });
 }
 
 void Resize(WorkpieceModel& m, size_t n) {
-  m.p_WB.resize(n);
-  m.n_W.resize(n);
-  m.area_mm2.resize(n);
-  m.patch_id.resize(n);
-  m.t_u.resize(n);
-  m.t_v.resize(n);
-  m.neighbours.resize(n);
-  m.radius_mm.resize(n);
-  m.kind.resize(n);
+  ForEachSampledArray(m, [n](auto& a) { a.resize(n); });
 }
 
 }  // namespace

@@ -17,11 +17,11 @@ enum class ContactModel {
 };
 
 struct WheelSpec {
-  double radius_mm = 50;          // R, to the belt surface
-  double width_mm = 25;           // w, the face width along y
-  double edge_radius_mm = 3;      // r_e, the rounded edges of the face (0: sharp)
-  double youngs_modulus_mpa = 10; // E of the rubber
-  double poisson_ratio = 0.45;    // nu of the rubber, in [0, 0.5)
+  double radius_mm = 50;           // R, to the belt surface
+  double width_mm = 25;            // w, the face width along y
+  double edge_radius_mm = 3;       // r_e, the rounded edges of the face (0: sharp)
+  double youngs_modulus_mpa = 10;  // E of the rubber
+  double poisson_ratio = 0.45;     // nu of the rubber, in [0, 0.5)
   double rubber_thickness_mm = 20;
   ContactModel model = ContactModel::kElasticLayer;
 };
@@ -41,17 +41,17 @@ struct ContactGrid {
 };
 
 struct ContactSolverOptions {
-  double tolerance = 1e-8;      // on the relative pressure change per iteration
+  double tolerance = 1e-8;  // on the relative pressure change per iteration
   int max_iterations = 500;
   double force_rel_tol = 1e-6;  // force control: |F - F_target| <= this * F_target
 };
 
 struct ContactResult {
-  double force_n = 0;          // the total contact force
-  double approach_mm = 0;      // delta: how far the wheel is pressed down past touching z = 0
+  double force_n = 0;      // the total contact force
+  double approach_mm = 0;  // delta: how far the wheel is pressed down past touching z = 0
   double max_pressure_mpa = 0;
   int contact_cells = 0;
-  int iterations = 0;          // of the elastic solver, summed over a force-control search
+  int iterations = 0;  // of the elastic solver, summed over a force-control search
   bool converged = false;
 };
 

@@ -36,17 +36,17 @@ double AngleDeg(const Eigen::Quaterniond& a, const Eigen::Quaterniond& b);
 // A programmed point after conversion: position in mm in the workpiece frame W, orientation of
 // the contact frame C in W, and the feed toward the next point.
 struct PathPoint {
-  Eigen::Vector3d p_WC = Eigen::Vector3d::Zero();   // mm
+  Eigen::Vector3d p_WC = Eigen::Vector3d::Zero();  // mm
   Eigen::Quaterniond q_WC = Eigen::Quaterniond::Identity();
-  double feed_mm_s = 10;       // V_w, > 0
-  double force_n = 0;          // force control target (when force_control)
+  double feed_mm_s = 10;  // V_w, > 0
+  double force_n = 0;     // force control target (when force_control)
   bool force_control = true;
-  double infeed_mm = 0;        // position control: extra depth past touching
+  double infeed_mm = 0;  // position control: extra depth past touching
 };
 
 struct DensifyOptions {
-  double max_step_mm = 0.25;   // at most this far between consecutive contact points
-  double max_step_deg = 0.5;   // at most this much rotation between them
+  double max_step_mm = 0.25;  // at most this far between consecutive contact points
+  double max_step_deg = 0.5;  // at most this much rotation between them
 };
 
 // A contact point after densification: the pose, how long the wheel dwells there, and which
@@ -54,12 +54,12 @@ struct DensifyOptions {
 struct ContactPoint {
   Eigen::Vector3d p_WC = Eigen::Vector3d::Zero();
   Eigen::Quaterniond q_WC = Eigen::Quaterniond::Identity();
-  double dwell_s = 0;           // the path halfway to each neighbour, divided by the feed
+  double dwell_s = 0;  // the path halfway to each neighbour, divided by the feed
   double force_n = 0;
   bool force_control = true;
   double infeed_mm = 0;
   double feed_mm_s = 10;
-  int source_index = 0;         // the programmed point this one starts from
+  int source_index = 0;  // the programmed point this one starts from
 };
 
 // Inserts points so that consecutive ones are at most max_step_mm and max_step_deg apart:
