@@ -2,7 +2,8 @@
 # shared by the CLI and (from the daemon issue on) the daemon.
 add_library(surfgrind_job STATIC job/job_file.cc job/from_proto.cc job/report.cc job/process.cc)
 add_library(surfgrind::job ALIAS surfgrind_job)
-target_include_directories(surfgrind_job PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+target_include_directories(surfgrind_job PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                         PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(surfgrind_job PUBLIC surfgrind::proto surfgrind::sim_core
                                      PRIVATE surfgrind_warnings)
 

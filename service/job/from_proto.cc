@@ -2,6 +2,7 @@
 #include <limits>
 #include <string>
 
+#include "job/field_checks.h"
 #include "surfgrind/service/job.h"
 #include "surfgrind/sim/error.h"
 #include "surfgrind/sim/geometry/nurbs.h"
@@ -10,20 +11,12 @@
 namespace surfgrind::service {
 namespace {
 
-std::string Str(double x) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%.9g", x);
-  return buf;
-}
-
 std::filesystem::path Resolve(const std::string& file, const std::filesystem::path& base_dir) {
   const std::filesystem::path p(file);
   return p.is_absolute() ? p : base_dir / p;
 }
 
-void RequireFinite(double x, const std::string& field) {
-  if (!std::isfinite(x)) ThrowInvalid(field, "is not finite (" + Str(x) + ")");
-}
+void RequireFinite(double x, const std::string& field) { internal::Finite(x, field); }
 
 int ToInt(uint32_t x, const std::string& field) {
   if (x > static_cast<uint32_t>(std::numeric_limits<int>::max())) {
@@ -66,14 +59,15 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
   RequireFinite(h, sampling + ".spacingMm");
   if (!(h > 0)) {
     ThrowInvalid(sampling + ".spacingMm",
-                 "is " + Str(h) + (h == 0 ? " (or missing)" : "") + ", expected > 0");
+                 "is " + FormatNumber(h) + (h == 0 ? " (or missing)" : "") + ", expected > 0");
   }
   in.sampling.spacing_mm = h;
   in.sampling.boundary_interval_mm = h / 2;
   if (w.sampling().has_boundary_interval_mm()) {
     const double e = w.sampling().boundary_interval_mm();
     RequireFinite(e, sampling + ".boundaryIntervalMm");
-    if (!(e > 0)) ThrowInvalid(sampling + ".boundaryIntervalMm", "is " + Str(e) + ", expected > 0");
+    if (!(e > 0))
+      ThrowInvalid(sampling + ".boundaryIntervalMm", "is " + FormatNumber(e) + ", expected > 0");
     in.sampling.boundary_interval_mm = e;
   }
 
@@ -112,7 +106,8 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
   if (s.has_max_allowance_mm()) {
     RequireFinite(s.max_allowance_mm(), stock + ".maxAllowanceMm");
     if (!(s.max_allowance_mm() > 0)) {
-      ThrowInvalid(stock + ".maxAllowanceMm", "is " + Str(s.max_allowance_mm()) + ", expected > 0");
+      ThrowInvalid(stock + ".maxAllowanceMm",
+                   "is " + FormatNumber(s.max_allowance_mm()) + ", expected > 0");
     }
     in.stock.max_allowance_mm = s.max_allowance_mm();
   }
@@ -121,7 +116,7 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
       RequireFinite(s.uniform_allowance_mm(), stock + ".uniformAllowanceMm");
       in.stock.kind = sim::StockSpec::Kind::kUniformAllowance;
       in.stock.uniform_allowance_mm = s.uniform_allowance_mm();
-      in.stock_source = "uniform allowance " + Str(s.uniform_allowance_mm()) + " mm";
+      in.stock_source = "uniform allowance " + FormatNumber(s.uniform_allowance_mm()) + " mm";
       break;
     case v1::Stock::kMeshFile: {
       if (s.mesh_file().empty()) ThrowInvalid(stock + ".meshFile", "is empty");
@@ -148,8 +143,8 @@ sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& fie
   RequireFinite(t.lower_mm(), field + ".lowerMm");
   RequireFinite(t.upper_mm(), field + ".upperMm");
   if (t.lower_mm() > t.upper_mm()) {
-    ThrowInvalid(
-        field, "lowerMm (" + Str(t.lower_mm()) + ") is above upperMm (" + Str(t.upper_mm()) + ")");
+    ThrowInvalid(field, "lowerMm (" + FormatNumber(t.lower_mm()) + ") is above upperMm (" +
+                            FormatNumber(t.upper_mm()) + ")");
   }
   return {t.lower_mm(), t.upper_mm()};
 }

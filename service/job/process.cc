@@ -2,30 +2,12 @@
 
 #include <cmath>
 
+#include "job/field_checks.h"
 #include "surfgrind/sim/error.h"
 
 namespace surfgrind::service {
-namespace {
-
-std::string Str(double x) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%.9g", x);
-  return buf;
-}
-
-double Positive(double x, const std::string& field) {
-  if (!std::isfinite(x)) ThrowInvalid(field, "is not finite (" + Str(x) + ")");
-  if (!(x > 0))
-    ThrowInvalid(field, "is " + Str(x) + (x == 0 ? " (or missing)" : "") + ", expected > 0");
-  return x;
-}
-
-double Finite(double x, const std::string& field) {
-  if (!std::isfinite(x)) ThrowInvalid(field, "is not finite (" + Str(x) + ")");
-  return x;
-}
-
-}  // namespace
+using internal::Finite;
+using internal::Positive;
 
 CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base_dir,
                          const std::string& field) {
@@ -38,13 +20,13 @@ CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base
   in.wheel.edge_radius_mm = Finite(w.edge_radius_mm(), wf + ".edgeRadiusMm");
   if (w.edge_radius_mm() < 0 || w.edge_radius_mm() > 0.5 * w.width_mm()) {
     ThrowInvalid(wf + ".edgeRadiusMm",
-                 "is " + Str(w.edge_radius_mm()) +
-                     ", expected 0 to widthMm / 2 = " + Str(0.5 * w.width_mm()));
+                 "is " + FormatNumber(w.edge_radius_mm()) +
+                     ", expected 0 to widthMm / 2 = " + FormatNumber(0.5 * w.width_mm()));
   }
   in.wheel.youngs_modulus_mpa = Positive(w.youngs_modulus_mpa(), wf + ".youngsModulusMpa");
   const double nu = Finite(w.poisson_ratio(), wf + ".poissonRatio");
   if (!(nu >= 0 && nu < 0.5)) {
-    ThrowInvalid(wf + ".poissonRatio", "is " + Str(nu) + ", expected 0 <= nu < 0.5");
+    ThrowInvalid(wf + ".poissonRatio", "is " + FormatNumber(nu) + ", expected 0 <= nu < 0.5");
   }
   in.wheel.poisson_ratio = nu;
   switch (w.contact_model()) {
@@ -101,9 +83,9 @@ CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base
   if (p.has_contact_half_length_mm()) {
     in.process.half_length_mm = Positive(p.contact_half_length_mm(), pf + ".contactHalfLengthMm");
     if (in.process.half_length_mm >= in.wheel.radius_mm) {
-      ThrowInvalid(pf + ".contactHalfLengthMm", "is " + Str(in.process.half_length_mm) +
+      ThrowInvalid(pf + ".contactHalfLengthMm", "is " + FormatNumber(in.process.half_length_mm) +
                                                     ", expected less than the wheel radius " +
-                                                    Str(in.wheel.radius_mm));
+                                                    FormatNumber(in.wheel.radius_mm));
     }
   }
   if (p.has_kriging_nugget_mm2()) {
@@ -173,13 +155,13 @@ ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& fi
           pp.force_control = true;
           pp.force_n = Finite(p.force_n(), f + ".forceN");
           if (pp.force_n < 0)
-            ThrowInvalid(f + ".forceN", "is " + Str(pp.force_n) + ", expected >= 0");
+            ThrowInvalid(f + ".forceN", "is " + FormatNumber(pp.force_n) + ", expected >= 0");
           break;
         case v1::PathPoint::kInfeedMm:
           pp.force_control = false;
           pp.infeed_mm = Finite(p.infeed_mm(), f + ".infeedMm");
           if (pp.infeed_mm < 0) {
-            ThrowInvalid(f + ".infeedMm", "is " + Str(pp.infeed_mm) + ", expected >= 0");
+            ThrowInvalid(f + ".infeedMm", "is " + FormatNumber(pp.infeed_mm) + ", expected >= 0");
           }
           break;
         case v1::PathPoint::CONTROL_NOT_SET:
@@ -205,10 +187,10 @@ void CheckReach(const ProgramInputs& program, const sim::WheelSpec& wheel,
       const Eigen::Vector3d& p = program.paths[k][j].p_WC;
       const double dist = (p - p.cwiseMax(lo_mm).cwiseMin(hi_mm)).norm();
       if (dist > reach) {
-        ThrowInvalid(
-            field + ".paths[" + std::to_string(k) + "].points[" + std::to_string(j) +
-                "].positionMm",
-            "is " + Str(dist) + " mm from the workpiece; the wheel reaches " + Str(reach) + " mm");
+        ThrowInvalid(field + ".paths[" + std::to_string(k) + "].points[" + std::to_string(j) +
+                         "].positionMm",
+                     "is " + FormatNumber(dist) + " mm from the workpiece; the wheel reaches " +
+                         FormatNumber(reach) + " mm");
       }
     }
   }

@@ -1,5 +1,7 @@
 #include "surfgrind/sim/error.h"
 
+#include <cstdio>
+
 namespace surfgrind {
 
 const char* ErrorCodeName(ErrorCode code) {
@@ -23,6 +25,12 @@ Error::Error(ErrorCode code, std::string where, std::string reason)
       code_(code),
       where_(std::move(where)),
       reason_(std::move(reason)) {}
+
+std::string FormatNumber(double x) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.9g", x);
+  return buf;
+}
 
 void ThrowInvalid(std::string where, std::string reason) {
   throw Error(ErrorCode::kInvalidArgument, std::move(where), std::move(reason));

@@ -12,12 +12,6 @@ namespace {
 
 constexpr int kMaxDegree = 15;  // bounds the stack arrays of the evaluator
 
-std::string Str(double x) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%.9g", x);
-  return buf;
-}
-
 // The knot span index i with knots[i] <= u < knots[i+1], in [p, n] (The NURBS Book, A2.1).
 int FindSpan(int n, int p, double u, const std::vector<double>& U) {
   if (u >= U[n + 1]) return n;
@@ -170,24 +164,25 @@ void CheckKnots(const std::vector<double>& knots, int count, int degree, std::st
   }
   for (size_t i = 0; i < knots.size(); ++i) {
     if (!std::isfinite(knots[i])) {
-      ThrowInvalid(field + "[" + std::to_string(i) + "]", "is not finite (" + Str(knots[i]) + ")");
+      ThrowInvalid(field + "[" + std::to_string(i) + "]",
+                   "is not finite (" + FormatNumber(knots[i]) + ")");
     }
     if (i > 0 && knots[i] < knots[i - 1]) {
-      ThrowInvalid(field + "[" + std::to_string(i) + "]", "decreases: " + Str(knots[i]) +
-                                                              " after " + Str(knots[i - 1]) +
-                                                              " (knots must be non-decreasing)");
+      ThrowInvalid(field + "[" + std::to_string(i) + "]",
+                   "decreases: " + FormatNumber(knots[i]) + " after " + FormatNumber(knots[i - 1]) +
+                       " (knots must be non-decreasing)");
     }
   }
   if (!(knots[count] > knots[degree])) {
-    ThrowInvalid(field, "spans an empty parameter domain [" + Str(knots[degree]) + ", " +
-                            Str(knots[count]) + "]");
+    ThrowInvalid(field, "spans an empty parameter domain [" + FormatNumber(knots[degree]) + ", " +
+                            FormatNumber(knots[count]) + "]");
   }
   // Interior knots of multiplicity > degree make the surface discontinuous.
   for (int i = degree + 1; i < count;) {
     int m = 1;
     while (i + m < count && knots[i + m] == knots[i]) ++m;
     if (m > degree) {
-      ThrowInvalid(field, "has interior knot " + Str(knots[i]) + " of multiplicity " +
+      ThrowInvalid(field, "has interior knot " + FormatNumber(knots[i]) + " of multiplicity " +
                               std::to_string(m) + " > " + degree_name + " " +
                               std::to_string(degree) + " (the surface would break apart)");
     }
@@ -233,7 +228,8 @@ void ValidateNurbs(const NurbsSurface& s, std::string_view where) {
     const Eigen::Vector3d& c = s.control_points[i];
     if (!c.allFinite()) {
       ThrowInvalid(w + ".controlPointsMm[" + std::to_string(i) + "]",
-                   "is not finite (" + Str(c.x()) + ", " + Str(c.y()) + ", " + Str(c.z()) + ")");
+                   "is not finite (" + FormatNumber(c.x()) + ", " + FormatNumber(c.y()) + ", " +
+                       FormatNumber(c.z()) + ")");
     }
   }
   if (!s.weights.empty()) {
@@ -245,7 +241,7 @@ void ValidateNurbs(const NurbsSurface& s, std::string_view where) {
     for (size_t i = 0; i < n; ++i) {
       if (!(std::isfinite(s.weights[i]) && s.weights[i] > 0)) {
         ThrowInvalid(w + ".weights[" + std::to_string(i) + "]",
-                     "is " + Str(s.weights[i]) + ", expected a finite weight > 0");
+                     "is " + FormatNumber(s.weights[i]) + ", expected a finite weight > 0");
       }
     }
   }
@@ -266,8 +262,8 @@ void ValidateNurbs(const NurbsSurface& s, std::string_view where) {
   for (const auto& c : s.control_points) box.extend(c);
   const double size = box.diagonal().norm();
   if (!(area > 1e-12 * size * size) || size == 0) {
-    ThrowInvalid(w, "is degenerate: its surface has no area (" + Str(area) +
-                        " mm^2; control net spans " + Str(size) + " mm)");
+    ThrowInvalid(w, "is degenerate: its surface has no area (" + FormatNumber(area) +
+                        " mm^2; control net spans " + FormatNumber(size) + " mm)");
   }
 }
 

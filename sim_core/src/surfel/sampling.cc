@@ -19,12 +19,6 @@ namespace {
 
 constexpr int kProbe = 65;  // probe lines per direction used to measure arc lengths
 
-std::string Str(double x) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%.6g", x);
-  return buf;
-}
-
 // n parameters whose cumulative length `cum` (over `probe`) is evenly spread; ends are exact.
 std::vector<double> InvertCumulative(const std::vector<double>& probe,
                                      const std::vector<double>& cum, int n) {
@@ -166,8 +160,9 @@ GridLines PlanGridLines(const SurfacePatch& patch, double spacing_mm) {
   const ParamBox b = patch.Domain();
   if (!(std::isfinite(b.u0) && std::isfinite(b.u1) && std::isfinite(b.v0) && std::isfinite(b.v1) &&
         b.u1 > b.u0 && b.v1 > b.v0)) {
-    ThrowInvalid(patch.Name(), "has an empty or infinite parameter domain [" + Str(b.u0) + ", " +
-                                   Str(b.u1) + "] x [" + Str(b.v0) + ", " + Str(b.v1) + "]");
+    ThrowInvalid(patch.Name(), "has an empty or infinite parameter domain [" + FormatNumber(b.u0) +
+                                   ", " + FormatNumber(b.u1) + "] x [" + FormatNumber(b.v0) + ", " +
+                                   FormatNumber(b.v1) + "]");
   }
   std::vector<double> pu(kProbe), pv(kProbe);
   for (int i = 0; i < kProbe; ++i) {
@@ -200,15 +195,15 @@ GridLines PlanGridLines(const SurfacePatch& patch, double spacing_mm) {
   const double tiny = 1e-9 * std::max(1.0, spacing_mm);
   if (!(max_u > tiny) || !(max_v > tiny)) {
     ThrowInvalid(patch.Name(), std::string("is degenerate: its ") + (max_u > tiny ? "v" : "u") +
-                                   " lines have no length (" + Str(std::min(max_u, max_v)) +
-                                   " mm)");
+                                   " lines have no length (" +
+                                   FormatNumber(std::min(max_u, max_v)) + " mm)");
   }
   const double nu = std::ceil(max_u / spacing_mm - 1e-6) + 1;
   const double nv = std::ceil(max_v / spacing_mm - 1e-6) + 1;
   if (nu * nv > 4e9) {
     throw Error(ErrorCode::kResourceExhausted, "sampling",
-                "spacing " + Str(spacing_mm) + " mm would make " + Str(nu * nv) + " surfels on " +
-                    patch.Name() + "; use a larger spacingMm");
+                "spacing " + FormatNumber(spacing_mm) + " mm would make " + FormatNumber(nu * nv) +
+                    " surfels on " + patch.Name() + "; use a larger spacingMm");
   }
   GridLines g;
   g.us = InvertCumulative(pu, cum_u, std::max(2, static_cast<int>(nu)));
@@ -237,8 +232,8 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     total += grids[k].lines.us.size() * grids[k].lines.vs.size();
     if (total > max_surfels) {
       throw Error(ErrorCode::kResourceExhausted, "sampling",
-                  "spacing " + Str(h) + " mm makes more than " + std::to_string(max_surfels) +
-                      " surfels (the limit); use a larger spacingMm");
+                  "spacing " + FormatNumber(h) + " mm makes more than " +
+                      std::to_string(max_surfels) + " surfels (the limit); use a larger spacingMm");
     }
   }
   // 2. Evaluate every grid into the (uncompacted) arrays, rows in parallel. Room for the
@@ -500,7 +495,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     m.patches[k].boundary_count = static_cast<uint32_t>(m.size() - m.patches[k].boundary_first);
     if (m.size() > max_surfels) {
       throw Error(ErrorCode::kResourceExhausted, "sampling",
-                  "boundary interval " + Str(e) + " mm makes more than " +
+                  "boundary interval " + FormatNumber(e) + " mm makes more than " +
                       std::to_string(max_surfels) + " surfels (the limit)");
     }
   }

@@ -16,12 +16,6 @@ double MsSince(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
 
-std::string Str(double x) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%.6g", x);
-  return buf;
-}
-
 }  // namespace
 
 std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
@@ -29,11 +23,12 @@ std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
     const StockSpec& stock, const BuildOptions& options) {
   if (patches.empty()) ThrowInvalid("design", "has no patch");
   if (!(std::isfinite(sampling.spacing_mm) && sampling.spacing_mm > 0)) {
-    ThrowInvalid("sampling.spacingMm", "is " + Str(sampling.spacing_mm) + ", expected > 0");
+    ThrowInvalid("sampling.spacingMm",
+                 "is " + FormatNumber(sampling.spacing_mm) + ", expected > 0");
   }
   if (!(std::isfinite(sampling.boundary_interval_mm) && sampling.boundary_interval_mm > 0)) {
     ThrowInvalid("sampling.boundaryIntervalMm",
-                 "is " + Str(sampling.boundary_interval_mm) + ", expected > 0");
+                 "is " + FormatNumber(sampling.boundary_interval_mm) + ", expected > 0");
   }
   auto model = std::make_shared<WorkpieceModel>();
   auto t0 = std::chrono::steady_clock::now();
@@ -59,7 +54,8 @@ std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
       ThrowInvalid("stock.meshFile", "holds no triangle");
     }
     if (!(std::isfinite(stock.max_allowance_mm) && stock.max_allowance_mm > 0)) {
-      ThrowInvalid("stock.maxAllowanceMm", "is " + Str(stock.max_allowance_mm) + ", expected > 0");
+      ThrowInvalid("stock.maxAllowanceMm",
+                   "is " + FormatNumber(stock.max_allowance_mm) + ", expected > 0");
     }
     const internal::StockCaster caster(*stock.mesh);
     model->timings.bvh_ms = MsSince(t0);

@@ -38,4 +38,7 @@ class Error : public std::runtime_error {
 // Shorthand for the most common case.
 [[noreturn]] void ThrowInvalid(std::string where, std::string reason);
 
+// A number as messages print it: up to 9 significant digits, no trailing zeros ("0.25", "nan").
+std::string FormatNumber(double x);
+
 }  // namespace surfgrind
