@@ -125,9 +125,22 @@ int RunSimulate(const SimulateOptions& o) {
       fsum(program.paths.size(), 0);
   std::vector<uint32_t> fcount(program.paths.size(), 0);
   uint32_t no_contact = 0, collisions = 0;
-  for (size_t k = 0; k < points.size(); ++k) {
+  sim::RunOptions run;
+  run.band = band;
+  run.progress_every = static_cast<size_t>(o.progress_every);
+  run.trace = traced;
+  run.on_progress = [&](const sim::ProgramProgress& p) {
+    const sim::Assessment& a = p.assessment;
+    spdlog::info(
+        "contact point {}/{}: removed {:.4f} mm^3, error max {:+.4f} min {:+.4f} mm, "
+        "undercut {:.1f} %, gouge {:.1f} %",
+        p.done, p.total, p.removed_volume_mm3, a.max_mm, a.min_mm,
+        100 * a.area_share(sim::ErrorClass::kUndercut),
+        100 * a.area_share(sim::ErrorClass::kGouge));
+    return true;
+  };
+  run.on_point = [&](size_t k, const sim::ContactPointResult& r) {
     const int idx = static_cast<int>(k);
-    const sim::ContactPointResult r = simulation.Step(points[k], idx, {traced[k] != 0});
     const int path = path_of[k];
     if (r.no_contact) {
       ++no_contact;
@@ -190,22 +203,13 @@ int RunSimulate(const SimulateOptions& o) {
                     r.force_n, r.approach_mm);
       sim::WriteFieldPanelsPng(out / "trace" / (std::to_string(k) + ".png"), title, panels);
     }
-    if ((k + 1) % static_cast<size_t>(o.progress_every) == 0 || k + 1 == points.size()) {
-      const sim::Assessment a = sim::Assess(state.d_mm, model->area_mm2, band);
-      spdlog::info(
-          "contact point {}/{}: removed {:.4f} mm^3, error max {:+.4f} min {:+.4f} mm, "
-          "undercut {:.1f} %, gouge {:.1f} %",
-          k + 1, points.size(), simulation.removed_volume_mm3(), a.max_mm, a.min_mm,
-          100 * a.area_share(sim::ErrorClass::kUndercut),
-          100 * a.area_share(sim::ErrorClass::kGouge));
-    }
     if (o.snapshot_every > 0 && (k + 1) % static_cast<size_t>(o.snapshot_every) == 0) {
       simulation.FlushNormals();
       sim::WriteErrorMapPng(out / "snapshots" / (std::to_string(k + 1) + ".png"), *model, state,
                             band);
     }
-  }
-  simulation.FlushNormals();
+  };
+  sim::RunProgram(simulation, points, run);
   const double simulate_ms = Ms(t0);
 
   t0 = Clock::now();

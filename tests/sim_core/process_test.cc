@@ -375,5 +375,40 @@ TEST(FixtureCheck, FindsAClampInsideTheWheelAndNothingBesideIt) {
   EXPECT_EQ(hit.fixture, 1);
 }
 
+TEST(Process, RunProgramReportsOnlineProgressAndStopsWhenAsked) {
+  const auto m = Build(testing::Plate(), 0.5, 0.2);
+  SurfelState state = MakeSurfelState(*m);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  ProcessSimulation sim(*m, state, wheel, ProcessSpec{});
+  std::vector<PathPoint> path(2);
+  for (int k = 0; k < 2; ++k) {
+    path[k].p_WC = Eigen::Vector3d(20 + 60 * k, 25, 0.2);
+    path[k].force_n = 20;
+  }
+  const auto points = Densify(path, {0.25, 0.5});
+  ASSERT_EQ(points.size(), 241u);
+  RunOptions run;
+  run.band = {-0.02, 0.02};
+  run.progress_every = 50;
+  std::vector<ProgramProgress> seen;
+  run.on_progress = [&](const ProgramProgress& p) {
+    seen.push_back(p);
+    return p.done < 150;  // cancel at the first report past 150 points
+  };
+  const auto results = RunProgram(sim, points, run);
+  ASSERT_EQ(seen.size(), 3u);  // after 50, 100 and 150 points
+  EXPECT_EQ(results.size(), 150u);
+  for (size_t k = 0; k < seen.size(); ++k) {
+    EXPECT_EQ(seen[k].done, 50 * (k + 1));
+    EXPECT_EQ(seen[k].total, 241u);
+    if (k > 0) {
+      EXPECT_GT(seen[k].removed_volume_mm3, seen[k - 1].removed_volume_mm3);
+    }
+    // The online assessment sees the groove: the minimum error falls below the allowance.
+    EXPECT_LT(seen[k].assessment.min_mm, 0.2);
+  }
+}
+
 }  // namespace
 }  // namespace surfgrind::sim

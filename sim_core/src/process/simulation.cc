@@ -376,6 +376,31 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   return out;
 }
 
+std::vector<ContactPointResult> RunProgram(ProcessSimulation& simulation,
+                                           std::span<const ContactPoint> points,
+                                           const RunOptions& options) {
+  std::vector<ContactPointResult> results;
+  results.reserve(points.size());
+  const size_t every = std::max<size_t>(1, options.progress_every);
+  for (size_t k = 0; k < points.size(); ++k) {
+    StepOptions step;
+    step.trace = k < options.trace.size() && options.trace[k] != 0;
+    results.push_back(simulation.Step(points[k], static_cast<int>(k), step));
+    if (options.on_point) options.on_point(k, results.back());
+    if (options.on_progress && ((k + 1) % every == 0 || k + 1 == points.size())) {
+      ProgramProgress progress;
+      progress.done = k + 1;
+      progress.total = points.size();
+      progress.removed_volume_mm3 = simulation.removed_volume_mm3();
+      progress.assessment =
+          Assess(simulation.state().d_mm, simulation.model().area_mm2, options.band);
+      if (!options.on_progress(progress)) break;
+    }
+  }
+  simulation.FlushNormals();
+  return results;
+}
+
 std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const SurfelState& state,
                                               const ToleranceBand& band,
                                               const std::vector<uint8_t>& patch_toleranced,

@@ -101,6 +101,8 @@ class ProcessSimulation {
   void FlushNormals();
 
   const ContactTrace& last_trace() const { return trace_; }
+  const WorkpieceModel& model() const { return model_; }
+  const SurfelState& state() const { return state_; }
   double removed_volume_mm3() const { return removed_mm3_; }
   double grinding_time_s() const { return time_s_; }
   double belt_factor() const;  // k_t now
@@ -133,6 +135,30 @@ class ProcessSimulation {
   int steps_since_flush_ = 0;
   ContactTrace trace_;
 };
+
+// Online assessment while a program runs: statistics of the whole part after every k points.
+struct ProgramProgress {
+  size_t done = 0, total = 0;  // contact points simulated so far, of all
+  double removed_volume_mm3 = 0;
+  Assessment assessment;  // of all surfels, against the run's band
+};
+
+struct RunOptions {
+  ToleranceBand band;
+  size_t progress_every = 100;  // call on_progress every this many points, and after the last
+  // Called with the progress; return false to stop at this contact-point boundary (cancel).
+  std::function<bool(const ProgramProgress&)> on_progress;
+  // Called after each point with its index and result (traces, snapshots, counters).
+  std::function<void(size_t, const ContactPointResult&)> on_point;
+  std::vector<uint8_t> trace;  // per point: 1 to fill the trace before on_point sees it
+};
+
+// Runs the contact points in order (the program entry point that the CLI, the daemon's workers
+// and the live mode share). Returns the results of the points that ran; fewer than the program
+// if on_progress stopped it. Displaced normals are up to date on return.
+std::vector<ContactPointResult> RunProgram(ProcessSimulation& simulation,
+                                           std::span<const ContactPoint> points,
+                                           const RunOptions& options);
 
 // A connected undercut or gouge area (over the surfel neighbours).
 struct ProblemRegion {
