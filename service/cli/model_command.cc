@@ -94,7 +94,7 @@ int RunModel(const ModelOptions& o) {
   spdlog::info("loaded {} ({}; {}) in {:.1f} ms", o.job_path, in.design_source, in.stock_source,
                timings.load_ms());
 
-  const auto model = sim::BuildWorkpieceModel(in.patch_ptrs, in.sampling, in.stock);
+  const auto model = service::BuildModel(in);
   timings.set_sample_ms(model->timings.sample_ms);
   timings.set_stock_ms(model->timings.stock_ms);
   spdlog::info("built {} surfels: sampling {:.1f} ms, stock {:.1f} ms", model->size(),

@@ -82,7 +82,7 @@ int RunSimulate(const SimulateOptions& o) {
   const service::ProgramInputs program = service::ProgramFromProto(job.job.program());
   const std::vector<uint8_t> toleranced = service::TolerancedPatches(job.job, in.patches.size());
 
-  const auto model = sim::BuildWorkpieceModel(in.patch_ptrs, in.sampling, in.stock);
+  const auto model = service::BuildModel(in);
   sim::SurfelState state = sim::MakeSurfelState(*model);
   Eigen::Vector3d lo = Eigen::Vector3d::Constant(INFINITY), hi = -lo;
   for (size_t i = 0; i < model->size(); ++i) {

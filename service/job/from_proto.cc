@@ -137,6 +137,20 @@ WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem
   return in;
 }
 
+std::shared_ptr<const sim::WorkpieceModel> BuildModel(const WorkpieceInputs& in,
+                                                      const std::string& field) {
+  try {
+    return sim::BuildWorkpieceModel(in.patch_ptrs, in.sampling, in.stock);
+  } catch (const Error& e) {
+    // sim_core names its spec's fields (sampling.spacingMm, design, stock.meshFile); patch
+    // names are already full paths.
+    const bool spec_field = e.where().rfind("sampling", 0) == 0 ||
+                            e.where().rfind("design", 0) == 0 || e.where().rfind("stock", 0) == 0;
+    if (!spec_field) throw;
+    throw Error(e.code(), field + "." + e.where(), e.reason());
+  }
+}
+
 sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& field) {
   if (!job.has_tolerance()) ThrowInvalid(field, "is required (give lowerMm and upperMm)");
   const v1::Tolerance& t = job.tolerance();

@@ -447,6 +447,16 @@ TEST(WorkpieceModel, RefusesASpacingThatWouldMakeTooManySurfels) {
   }
 }
 
+TEST(WorkpieceModel, ASpacingLargerThanThePartKeepsItsCorners) {
+  // Neither a degenerate patch nor collapsed "poles": the corners, standing for the whole plate.
+  const auto m = Build(testing::Plate(), 1e300, Uniform(0.1));
+  EXPECT_EQ(m->grid_surfel_count, 4u);
+  EXPECT_TRUE(m->skipped_patches.empty());
+  double area = 0;
+  for (float a : m->area_mm2) area += a;
+  EXPECT_NEAR(area, 5000.0, 5000.0 * 1e-5);
+}
+
 TEST(WorkpieceModel, RejectsNonPositiveSpacing) {
   const NurbsPatch patch(testing::Plate(), "patches[0]");
   const SurfacePatch* p = &patch;

@@ -192,7 +192,10 @@ GridLines PlanGridLines(const SurfacePatch& patch, double spacing_mm) {
   for (const SurfaceFrame& fr : f) {
     if (!fr.p.allFinite()) ThrowInvalid(patch.Name(), "evaluates to a non-finite point");
   }
-  const double tiny = 1e-9 * std::max(1.0, spacing_mm);
+  // "No length" relative to the patch itself (its probe points' extent), not to the spacing.
+  Eigen::AlignedBox3d box;
+  for (const SurfaceFrame& fr : f) box.extend(fr.p);
+  const double tiny = 1e-9 * (1.0 + box.diagonal().norm());
   if (!(max_u > tiny) || !(max_v > tiny)) {
     ThrowInvalid(patch.Name(), std::string("is degenerate: its ") + (max_u > tiny ? "v" : "u") +
                                    " lines have no length (" +
@@ -201,7 +204,7 @@ GridLines PlanGridLines(const SurfacePatch& patch, double spacing_mm) {
   const double nu = std::ceil(max_u / spacing_mm - 1e-6) + 1;
   const double nv = std::ceil(max_v / spacing_mm - 1e-6) + 1;
   if (nu * nv > 4e9) {
-    throw Error(ErrorCode::kResourceExhausted, "sampling",
+    throw Error(ErrorCode::kResourceExhausted, "sampling.spacingMm",
                 "spacing " + FormatNumber(spacing_mm) + " mm would make " + FormatNumber(nu * nv) +
                     " surfels on " + patch.Name() + "; use a larger spacingMm");
   }
@@ -231,7 +234,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     grids[k].offset = total;
     total += grids[k].lines.us.size() * grids[k].lines.vs.size();
     if (total > max_surfels) {
-      throw Error(ErrorCode::kResourceExhausted, "sampling",
+      throw Error(ErrorCode::kResourceExhausted, "sampling.spacingMm",
                   "spacing " + FormatNumber(h) + " mm makes more than " +
                       std::to_string(max_surfels) + " surfels (the limit); use a larger spacingMm");
     }
@@ -305,13 +308,21 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     if (nu == 0) continue;  // skipped
     std::vector<int64_t> alias(nu * nv);
     for (size_t g = 0; g < nu * nv; ++g) alias[g] = static_cast<int64_t>(g);
+    // A line counts as collapsed (a pole) when it is shorter than a millionth of the spacing and
+    // than a ten-millionth of the patch's size (so a huge spacing does not collapse real edges).
+    Eigen::AlignedBox3f extent;
+    for (size_t g = 0; g < nu * nv; g += std::max<size_t>(1, nu * nv / 64)) {
+      if (keep[off + g]) extent.extend(m.p_WB[off + g]);
+    }
+    const double collapsed =
+        std::min(1e-6 * h, 1e-7 * (1.0 + (extent.isEmpty() ? 0.0 : extent.diagonal().norm())));
     auto collapse = [&](auto index, size_t count) {  // index(t) -> grid index along the line
       double len = 0.0;
       for (size_t t = 1; t < count; ++t) {
         if (!keep[off + index(t)] || !keep[off + index(t - 1)]) return;
         len += (m.p_WB[off + index(t)] - m.p_WB[off + index(t - 1)]).norm();
       }
-      if (len > 1e-6 * h) return;
+      if (len > collapsed) return;
       const size_t first = index(0);
       pg.pole[first] = 1;
       for (size_t t = 1; t < count; ++t) {
@@ -494,7 +505,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     }
     m.patches[k].boundary_count = static_cast<uint32_t>(m.size() - m.patches[k].boundary_first);
     if (m.size() > max_surfels) {
-      throw Error(ErrorCode::kResourceExhausted, "sampling",
+      throw Error(ErrorCode::kResourceExhausted, "sampling.boundaryIntervalMm",
                   "boundary interval " + FormatNumber(e) + " mm makes more than " +
                       std::to_string(max_surfels) + " surfels (the limit)");
     }

@@ -47,6 +47,12 @@ struct WorkpieceInputs {
 WorkpieceInputs WorkpieceFromProto(const v1::Workpiece& w, const std::filesystem::path& base_dir,
                                    const std::string& field = "workpiece");
 
+// Builds the surfel model of validated inputs. The model's own errors (a spacing that makes too
+// many surfels, a design with nothing to sample) come back with the job's field path
+// (`workpiece.sampling.spacingMm`).
+std::shared_ptr<const sim::WorkpieceModel> BuildModel(const WorkpieceInputs& in,
+                                                      const std::string& field = "workpiece");
+
 // Validates the tolerance band: present, finite, lower <= upper.
 sim::ToleranceBand ToleranceFromProto(const v1::Job& job, const std::string& field = "tolerance");
 
