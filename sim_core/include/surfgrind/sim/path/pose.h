@@ -66,8 +66,11 @@ struct ContactPoint {
 // positions lerped, orientations slerped (Eq. 6); force, infeed and feed of a segment are those
 // of its start point, except that force and infeed are lerped too. Each point stands for the
 // path halfway to its neighbours: dwell_k = |p_k - p_k-1| / (2 V_k-1) + |p_k+1 - p_k| / (2 V_k),
-// with V the feed of the segment. A path of one point has dwell 0 (a touch). Requires a
-// non-empty path.
+// with V the feed of the segment. A path of one point has dwell 0 (a touch); so does a pure
+// rotation (the wheel does not move along the surface). Throws INVALID_ARGUMENT for an empty
+// path, non-positive steps, a non-finite position, a quaternion norm off by more than 1e-3 or a
+// segment feed that is not > 0, and RESOURCE_EXHAUSTED past 10 million points. Step counts
+// round down anything within 1e-12 (relative) above a whole number.
 std::vector<ContactPoint> Densify(const std::vector<PathPoint>& path, const DensifyOptions& o);
 
 }  // namespace surfgrind::sim
