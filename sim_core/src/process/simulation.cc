@@ -235,7 +235,9 @@ void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& gr
         }
         a(nnear, nnear) = 0.0;
         b(nnear) = 1.0;
-        const auto x = a.partialPivLu().solve(b);
+        // A concrete vector: `auto` would keep an expression that refers to the LU temporary.
+        const Eigen::Matrix<double, Eigen::Dynamic, 1, 0, kMaxK + 1, 1> x =
+            a.partialPivLu().solve(b);
         double zk = 0;
         for (int i = 0; i < nnear; ++i) zk += x(i) * near[i][1];
         if (std::isfinite(zk)) z = zk;
