@@ -410,5 +410,37 @@ TEST(Process, RunProgramReportsOnlineProgressAndStopsWhenAsked) {
   }
 }
 
+TEST(Process, FindsMaterialDeepInsideTheWheelAndReportsTheCollision) {
+  // Position control with the contact plane 3 mm below the stock surface: material stands up
+  // to 3 mm into the wheel, deeper than the default search depth below the plane.
+  const auto m = Build(testing::Plate(), 0.5, 0.2);
+  SurfelState state = MakeSurfelState(*m);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  ProcessSimulation sim(*m, state, wheel, ProcessSpec{});
+  ContactPoint cp;
+  cp.p_WC = Eigen::Vector3d(50, 25, 0.2 - 3.0);
+  cp.force_control = false;
+  cp.infeed_mm = 0;
+  cp.dwell_s = 0;  // measure only
+  const ContactPointResult r = sim.Step(cp, 0);
+  // Winkler: p = k max(I, 0) per cell, I = 3 - gap(x, y) over the contact grid.
+  const double k =
+      wheel.youngs_modulus_mpa * (1 - wheel.poisson_ratio) /
+      ((1 + wheel.poisson_ratio) * (1 - 2 * wheel.poisson_ratio) * wheel.rubber_thickness_mm);
+  const ContactGrid& g = sim.last_trace().grid;
+  double expected = 0;
+  for (int j = 0; j < g.ny; ++j) {
+    for (int i = 0; i < g.nx; ++i) {
+      const double gap =
+          WheelGap(wheel, g.x0_mm + (i + 0.5) * g.dx_mm, g.y0_mm + (j + 0.5) * g.dy_mm);
+      expected += k * std::max(0.0, 3.0 - gap) * g.cell_area_mm2();
+    }
+  }
+  EXPECT_NEAR(r.force_n, expected, 1e-3 * expected);
+  // The cylinder holds material beyond the grid's length (|x| > 7.1 mm up to 17 mm): a collision.
+  EXPECT_GT(r.collision_surfels, 0);
+}
+
 }  // namespace
 }  // namespace surfgrind::sim

@@ -257,14 +257,25 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   // The footprint box in C, widened by the gridding radius, and its bounding box in W.
   const float hx = static_cast<float>(-grid_.x0_mm + gridding_radius_mm_);
   const float hy = static_cast<float>(0.5 * wheel_.width_mm + gridding_radius_mm_);
-  const float hz = static_cast<float>(process_.contact_depth_mm);
-  const Eigen::Vector3f half_W = R_WC.cwiseAbs() * Eigen::Vector3f(hx, hy, hz);
-  index_.Query(p_WC - half_W, p_WC + half_W, found_);
+  // Surfels down to the deepest the wheel can press are candidates: the configured depth, or
+  // more for a deep infeed, or for an approach that the last force-controlled points needed.
+  const float hz = static_cast<float>(
+      std::max({process_.contact_depth_mm, cp.force_control ? 0.0 : cp.infeed_mm + 0.5,
+                2.0 * last_approach_mm_ + 0.5}));
+  // Above the plane, material up to the rubber's thickness is in the wheel (deep contact, or a
+  // collision with the hub beyond it), so it is found too.
+  const float hz_up = static_cast<float>(
+      std::max<double>(hz, std::min(wheel_.radius_mm, std::isfinite(wheel_.rubber_thickness_mm)
+                                                          ? wheel_.rubber_thickness_mm + 0.5
+                                                          : 0.5 * wheel_.radius_mm)));
+  const Eigen::Vector3f centre_W = p_WC + 0.5f * (hz_up - hz) * z_C;
+  const Eigen::Vector3f half_W = R_WC.cwiseAbs() * Eigen::Vector3f(hx, hy, 0.5f * (hz_up + hz));
+  index_.Query(centre_W - half_W, centre_W + half_W, found_);
   local_.clear();
   local_p_.clear();
   for (uint32_t i : found_) {
     const Eigen::Vector3f q = R_CW * (state_.DisplacedPoint(model_, i) - p_WC);
-    if (std::abs(q.x()) > hx || std::abs(q.y()) > hy || std::abs(q.z()) > hz) continue;
+    if (std::abs(q.x()) > hx || std::abs(q.y()) > hy || q.z() < -hz || q.z() > hz_up) continue;
     if (!std::isfinite(state_.d_mm[i])) continue;  // no stock: nothing to grind
     if (model_.n_W[i].dot(z_C) < 0.2f) continue;   // faces away from the wheel
     local_.push_back(i);
@@ -284,6 +295,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
                          : solver_.SolvePosition(height_, mask_, cp.infeed_mm, pressure_);
   out.force_n = cr.force_n;
   out.approach_mm = cr.approach_mm;
+  last_approach_mm_ = std::isfinite(cr.approach_mm) ? cr.approach_mm : 0.0;
   out.max_pressure_mpa = cr.max_pressure_mpa;
   out.contact_cells = cr.contact_cells;
   out.iterations = cr.iterations;

@@ -31,8 +31,10 @@ struct ProcessSpec {
   double kriging_nugget_mm2 = 0.0;
   double kriging_slope_mm = 1e-4;
   int grid_nx = 64, grid_ny = 64;
-  double half_length_mm = 0;      // 0: sqrt(2 R * 0.5 mm)
-  double contact_depth_mm = 2.0;  // surfels down to this far below the contact plane are found
+  double half_length_mm = 0;  // 0: sqrt(2 R * 0.5 mm)
+  // Surfels down to this far below the contact plane are found (more when the infeed or the
+  // last approach needs it).
+  double contact_depth_mm = 2.0;
 };
 
 // What one contact point did.
@@ -121,6 +123,7 @@ class ProcessSimulation {
   SurfelIndex index_;
   double gridding_radius_mm_ = 1.0;
   double removed_mm3_ = 0, time_s_ = 0;
+  double last_approach_mm_ = 0;
   // Scratch, sized once.
   std::vector<uint32_t> found_, local_, changed_, normal_scratch_;
   std::vector<Eigen::Vector3f> local_p_;  // found surfels in C
