@@ -326,19 +326,23 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     const Eigen::Vector3f& q = local_p_[s];
     const double u = (q.x() - grid_.x0_mm) / grid_.dx_mm - 0.5;
     const double v = (q.y() - grid_.y0_mm) / grid_.dy_mm - 0.5;
-    const double gap_cyl = std::abs(q.x()) < wheel_.radius_mm
-                               ? wheel_.radius_mm - std::sqrt(wheel_.radius_mm * wheel_.radius_mm -
-                                                              static_cast<double>(q.x()) * q.x())
-                               : INFINITY;
-    const bool inside_cylinder = q.z() + cr.approach_mm > gap_cyl + 1e-3;
+    // How far the material stands inside the undeformed wheel's cylinder (<= 0: outside).
+    auto depth_in_cylinder = [&] {
+      const double x = q.x(), r = wheel_.radius_mm;
+      return std::abs(x) < r ? q.z() + cr.approach_mm - (r - std::sqrt(r * r - x * x)) : -INFINITY;
+    };
     if (u < -0.5 || v < -0.5 || u > nx - 0.5 || v > ny - 0.5) {
       // Off the contact grid: beside the face there is no wheel, but material inside the
       // wheel's cylinder beyond the grid's length hits the wheel where no contact is modelled.
-      if (std::abs(q.y()) < 0.5 * wheel_.width_mm && inside_cylinder) ++out.collision_surfels;
+      if (std::abs(q.y()) < 0.5 * wheel_.width_mm && depth_in_cylinder() > 1e-3) {
+        ++out.collision_surfels;
+      }
       continue;
     }
-    // Deeper into the wheel than its rubber: the hub.
-    if (inside_cylinder && q.z() + cr.approach_mm - gap_cyl > wheel_.rubber_thickness_mm) {
+    // Deeper into the wheel than its rubber: the hub. (The cylinder's gap is >= 0, so only
+    // material higher than the rubber above the plane can be that deep.)
+    if (q.z() + cr.approach_mm > wheel_.rubber_thickness_mm &&
+        depth_in_cylinder() > wheel_.rubber_thickness_mm) {
       ++out.collision_surfels;
     }
     const int i0 = static_cast<int>(std::floor(u)), j0 = static_cast<int>(std::floor(v));
