@@ -13,6 +13,7 @@
 #include <BRepPrimAPI_MakeBox.hxx>
 #include <BRepPrimAPI_MakeCone.hxx>
 #include <BRepPrimAPI_MakeCylinder.hxx>
+#include <BRepPrimAPI_MakePrism.hxx>
 #include <BRepPrimAPI_MakeRevol.hxx>
 #include <BRepPrimAPI_MakeSphere.hxx>
 #include <BRepPrimAPI_MakeTorus.hxx>
@@ -823,6 +824,61 @@ TEST(StepImport, RejectsNonPositiveBoundaryStep) {
   const SurfacePatch& p = *patches[0];
   ExpectThrowsError([&] { p.BoundaryPolylines(0); }, ErrorCode::kInvalidArgument, p.Name(),
                     "max_step_mm");
+}
+
+// One solid with both kinds of face: a bilinear B-spline top, z = 10 + x y / 10 over [0, 10]^2
+// (exactly representable), extruded down to z = 0 ... the prism's bottom is the same surface
+// moved down 10 mm, and its four sides are swept straight edges (a bilinear patch has straight
+// edges), so they lie on the side planes.
+TEST(StepImport, ReadsASolidWithABSplineFaceAndAnalyticFacesOnTheirKnownSurfaces) {
+  TColgp_Array2OfPnt poles(1, 2, 1, 2);
+  for (int i = 0; i < 2; ++i) {
+    for (int j = 0; j < 2; ++j) {
+      const double x = 10.0 * i, y = 10.0 * j;
+      poles.SetValue(i + 1, j + 1, gp_Pnt(x, y, 10 + x * y / 10));
+    }
+  }
+  TColStd_Array1OfReal knots(1, 2);
+  knots.SetValue(1, 0);
+  knots.SetValue(2, 1);
+  TColStd_Array1OfInteger mults(1, 2);
+  mults.SetValue(1, 2);
+  mults.SetValue(2, 2);
+  Handle(Geom_BSplineSurface) top =
+      new Geom_BSplineSurface(poles, knots, knots, mults, mults, 1, 1);
+  const TopoDS_Face face = BRepBuilderAPI_MakeFace(top, 1e-7);
+  const TopoDS_Shape solid = BRepPrimAPI_MakePrism(face, gp_Vec(0, 0, -10)).Shape();
+  const Patches patches = RoundTrip(solid, "bspline_prism");
+  ASSERT_EQ(patches.size(), 6u);
+  const auto bsplines = OfType(patches, "B-spline surface");
+  ASSERT_EQ(bsplines.size(), 2u) << "top and bottom";
+  // OCCT sweeps the B-spline's (straight) edges, so the sides are surfaces of linear extrusion:
+  // analytic swept surfaces, geometrically the four side planes.
+  const auto planes = OfType(patches, "surface of extrusion");
+  ASSERT_EQ(planes.size(), 4u) << "the four sides";
+  int tops = 0;
+  for (const SurfacePatch* p : bsplines) {
+    const Grid g = SampleGrid(*p, 9);
+    const bool is_top = g.frames[40].p.z() > 5;
+    tops += is_top;
+    for (const SurfaceFrame& f : g.frames) {
+      // On the known surface, 1e-6 mm: the STEP file stores the poles as decimal text.
+      EXPECT_NEAR(f.p.z(), (is_top ? 10 : 0) + f.p.x() * f.p.y() / 10, 1e-6);
+      // Outward: up on the top, down on the bottom (the exact normal is (-y/10, -x/10, 1)).
+      const Eigen::Vector3d up = Eigen::Vector3d(-f.p.y() / 10, -f.p.x() / 10, 1).normalized();
+      EXPECT_NEAR(f.n.dot(up), is_top ? 1.0 : -1.0, 1e-9);
+    }
+  }
+  EXPECT_EQ(tops, 1);
+  for (const SurfacePatch* p : planes) {
+    for (const SurfaceFrame& f : SampleGrid(*p, 5).frames) {
+      const double on_side = std::min(
+          {std::abs(f.p.x()), std::abs(f.p.x() - 10), std::abs(f.p.y()), std::abs(f.p.y() - 10)});
+      EXPECT_NEAR(on_side, 0, 1e-7);
+      // Outward: away from the prism's axis x = y = 5.
+      EXPECT_GT(f.n.x() * (f.p.x() - 5) + f.n.y() * (f.p.y() - 5), 0);
+    }
+  }
 }
 
 }  // namespace
