@@ -51,12 +51,13 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
       wheel_(wheel),
       process_(process),
       grid_(MakeGrid(wheel, process)),
+      spacing_mm_(SpacingEstimate(model)),
       solver_(wheel, grid_, SolverOptions()),
-      index_(model, state, std::max(2.0, 8 * SpacingEstimate(model))) {
+      index_(model, state, std::max(2.0, 8 * spacing_mm_)) {
   // Consecutive contact points are alike: start each solve from the last one (measured to save
   // 5-25 % of the solve time, docs/PERFORMANCE.md).
   solver_.set_warm_start(true);
-  const double h = SpacingEstimate(model);
+  const double h = spacing_mm_;
   gridding_radius_mm_ = std::max({grid_.dx_mm, grid_.dy_mm, 1.5 * h});
   const size_t cells = static_cast<size_t>(grid_.nx) * grid_.ny;
   height_.assign(cells, 0.0f);

@@ -130,6 +130,9 @@ struct PatchGrid {
   size_t offset = 0;           // first index of this patch in the uncompacted grid arrays
   std::vector<int32_t> to_id;  // grid index -> surfel id (merged pole samples -> the pole), -1
   std::vector<uint8_t> pole;   // grid index -> 1 where the sample is a merged pole
+  // The boundary curves in uv, fetched once (OCCT samples its pcurves for them): they classify
+  // the trim and carry the boundary re-sampling.
+  std::vector<std::vector<Eigen::Vector2d>> boundary;
 };
 
 // Applies f to every per-surfel array that the sampler fills (all but d0_mm).
@@ -259,8 +262,9 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const size_t nu = us.size(), nv = vs.size(), off = grids[k].offset;
     if (nu == 0) continue;  // skipped
     const bool trimmed = patch.IsTrimmed();
+    grids[k].boundary = patch.BoundaryPolylines(std::min(e, h));
     if (trimmed) {
-      const auto trim = patch.BoundaryPolylines(std::min(e, h));
+      const auto& trim = grids[k].boundary;
       double min_dv = INFINITY;
       for (size_t j = 1; j < nv; ++j) min_dv = std::min(min_dv, vs[j] - vs[j - 1]);
       const double v_shift = 1.234567e-4 * min_dv;
@@ -421,7 +425,7 @@ void SamplePatches(std::span<const SurfacePatch* const> patches, const SamplingS
     const ParamBox box = patch.Domain();
     m.patches[k].boundary_first = static_cast<uint32_t>(m.size());
     if (nu == 0) continue;  // skipped
-    for (const std::vector<Eigen::Vector2d>& line : patch.BoundaryPolylines(e)) {
+    for (const std::vector<Eigen::Vector2d>& line : pg.boundary) {
       if (line.size() < 2) continue;
       std::vector<SurfaceFrame> lf(line.size());
       patch.Evaluate(line, lf);

@@ -119,6 +119,7 @@ class ProcessSimulation {
   WheelSpec wheel_;
   ProcessSpec process_;
   ContactGrid grid_;
+  double spacing_mm_;  // the typical surfel spacing, estimated once (before index_ needs it)
   ContactSolver solver_;
   SurfelIndex index_;
   double gridding_radius_mm_ = 1.0;
