@@ -21,9 +21,9 @@ using internal::Transaction;
 
 namespace {
 
-// Version 1 is the first schema. A later one migrates from each older version in Open; until
-// then any other version is refused rather than guessed at.
-constexpr int kSchemaVersion = 1;
+// Version 1 is the first schema; version 2 adds the PLC tables (kSchemaV2), and Open migrates a
+// version 1 store to it. Any other version is refused rather than guessed at.
+constexpr int kSchemaVersion = 2;
 
 // Blobs are opaque bytes from the daemon. Optional references are NULL, not "", so the foreign
 // keys skip them (an inline workpiece or cell has no row to point at). state and verdict carry
@@ -95,20 +95,47 @@ CREATE TABLE audit (
 CREATE INDEX audit_by_job ON audit (job_id, seq);
 )sql";
 
+// Version 2: what the cell PLC needs, whose registers hold 32-bit numbers, not ids. job_plc gives
+// every job a number (AUTOINCREMENT: increasing, never reused, and unlike a rowid kept by VACUUM)
+// and the stored PLC program it was validated from (0: none); its rows go with their job.
+// plc_programs holds submissions stored under a number for the PLC's Validate command; the cell
+// is referenced by name and version (0: the latest at each Validate), so it has no foreign key.
+constexpr const char* kSchemaV2 = R"sql(
+CREATE TABLE job_plc (
+  number INTEGER PRIMARY KEY AUTOINCREMENT,
+  job_id TEXT NOT NULL UNIQUE REFERENCES jobs (id) ON DELETE CASCADE,
+  plc_program INTEGER NOT NULL CHECK (plc_program BETWEEN 0 AND 4294967295)
+);
+CREATE TABLE plc_programs (
+  number INTEGER PRIMARY KEY CHECK (number BETWEEN 1 AND 4294967295),
+  program_name TEXT NOT NULL,
+  program_sha256 TEXT NOT NULL,
+  workpiece_id TEXT REFERENCES workpieces (id),
+  cell_name TEXT,
+  cell_version INTEGER NOT NULL CHECK (cell_version >= 0),
+  request BLOB NOT NULL,
+  updated_unix_ms INTEGER NOT NULL,
+  updated_by TEXT NOT NULL
+);
+INSERT INTO job_plc (job_id, plc_program) SELECT id, 0 FROM jobs ORDER BY created_unix_ms, id;
+)sql";
+
 // The job columns ReadJob reads, in its order; the listings leave out the two blobs at the end.
 #define SURFGRIND_JOB_COLUMNS                                                                    \
   "id, idempotency_key, request_sha256, workpiece_id, cell_name, cell_version, program_sha256, " \
   "program_name, state, verdict, attempts, points_done, points_total, error_code, "              \
   "error_message, submitted_by, created_unix_ms, updated_unix_ms, finished_unix_ms, "            \
-  "cancel_requested"
+  "cancel_requested, "                                                                           \
+  "(SELECT number FROM job_plc WHERE job_plc.job_id = jobs.id), "                                \
+  "(SELECT plc_program FROM job_plc WHERE job_plc.job_id = jobs.id)"
 #define SURFGRIND_JOB_COLUMNS_WITH_BYTES SURFGRIND_JOB_COLUMNS ", request, result"
 // A JobFilter as parameters ?1 to ?6 (BindFilter); NULL means "any".
 #define SURFGRIND_JOB_FILTER                                                    \
   "(?1 IS NULL OR state = ?1) AND (?2 IS NULL OR workpiece_id = ?2) AND "       \
   "(?3 IS NULL OR cell_name = ?3) AND (?4 IS NULL OR program_sha256 = ?4) AND " \
   "(?5 IS NULL OR created_unix_ms >= ?5) AND (?6 IS NULL OR created_unix_ms < ?6)"
-constexpr int kJobRequestColumn = 20;
-constexpr int kJobResultColumn = 21;
+constexpr int kJobRequestColumn = 22;
+constexpr int kJobResultColumn = 23;
 
 constexpr size_t kMaxIdempotencyKeyBytes = 512;  // the API's 128 characters, 4 bytes each at most
 constexpr size_t kMaxJobIdBytes = 64;
@@ -238,6 +265,10 @@ JobRecord ReadJob(const Query& q, bool with_bytes) {
   job.updated_unix_ms = q.Int(17);
   job.finished_unix_ms = q.Int(18);
   job.cancel_requested = q.Int(19) != 0;
+  // A number beyond 32 bits (after 4 billion jobs) cannot be named by a PLC: shown as none.
+  const int64_t number = q.Int(20);
+  job.plc_number = number > 0 && number <= UINT32_MAX ? static_cast<uint32_t>(number) : 0;
+  job.plc_program = static_cast<uint32_t>(q.Int(21));  // CHECK: 0 .. 2^32 - 1
   if (with_bytes) {
     job.request = q.Blob(kJobRequestColumn);
     job.result = q.Blob(kJobResultColumn);
@@ -349,7 +380,16 @@ int InitDatabase(Db& db) {
     }
     Transaction tx(db);
     db.Exec(kSchema, "create the schema");
-    db.Exec("PRAGMA user_version=1", "set the schema version");
+    db.Exec(kSchemaV2, "create the schema");
+    db.Exec("PRAGMA user_version=2", "set the schema version");
+    tx.Commit();
+    return kSchemaVersion;
+  }
+  if (version == 1) {
+    // One transaction: a crash during the migration leaves the version 1 store as it was.
+    Transaction tx(db);
+    db.Exec(kSchemaV2, "migrate the schema from version 1 to 2");
+    db.Exec("PRAGMA user_version=2", "set the schema version");
     tx.Commit();
     return kSchemaVersion;
   }
@@ -458,6 +498,22 @@ struct Store::Impl {
       "created_unix_ms, updated_unix_ms, finished_unix_ms, cancel_requested) VALUES (?1, ?2, ?3, "
       "?4, ?5, ?6, ?7, ?8, ?9, 1, 0, 0, 0, ?10, '', '', x'', ?11, ?12, ?13, 0, 0)"};
   Statement get_job{db, "SELECT " SURFGRIND_JOB_COLUMNS_WITH_BYTES " FROM jobs WHERE id = ?1"};
+  Statement insert_job_plc{db, "INSERT INTO job_plc (job_id, plc_program) VALUES (?1, ?2)"};
+  Statement job_of_plc_number{db, "SELECT job_id FROM job_plc WHERE number = ?1"};
+
+  Statement put_plc_program{db,
+      "INSERT INTO plc_programs (number, program_name, program_sha256, workpiece_id, cell_name, "
+      "cell_version, request, updated_unix_ms, updated_by) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, "
+      "?8, ?9) ON CONFLICT (number) DO UPDATE SET program_name = ?2, program_sha256 = ?3, "
+      "workpiece_id = ?4, cell_name = ?5, cell_version = ?6, request = ?7, updated_unix_ms = ?8, "
+      "updated_by = ?9"};
+  Statement get_plc_program{db,
+      "SELECT number, program_name, program_sha256, workpiece_id, cell_name, cell_version, "
+      "updated_unix_ms, updated_by, request FROM plc_programs WHERE number = ?1"};
+  Statement list_plc_programs{db,
+      "SELECT number, program_name, program_sha256, workpiece_id, cell_name, cell_version, "
+      "updated_unix_ms, updated_by FROM plc_programs ORDER BY number"};
+  Statement delete_plc_program{db, "DELETE FROM plc_programs WHERE number = ?1"};
 
   Statement set_running{db,
       "UPDATE jobs SET state = 2, attempts = attempts + 1, points_done = 0, updated_unix_ms = ?2 "
@@ -839,8 +895,116 @@ JobRecord Store::CreateJob(JobRecord job, const std::string& program_bytes, bool
         .Bind(13, job.updated_unix_ms);
     q.Run();
   }
+  {
+    Query q(impl_->insert_job_plc);
+    q.BindText(1, job.id).Bind(2, static_cast<int64_t>(job.plc_program));
+    q.Run();
+    const int64_t number = sqlite3_last_insert_rowid(impl_->db.get());
+    job.plc_number = number <= UINT32_MAX ? static_cast<uint32_t>(number) : 0;
+  }
   tx.Commit();  // synchronous=FULL: the WAL is on disk when this returns
   return job;
+}
+
+std::optional<std::string> Store::JobIdOfPlcNumber(uint32_t number) {
+  std::lock_guard lock(impl_->mu);
+  Query q(impl_->job_of_plc_number);
+  q.Bind(1, static_cast<int64_t>(number));
+  if (!q.Step()) return std::nullopt;
+  return q.Text(0);
+}
+
+// --- PLC programs
+
+namespace {
+
+PlcProgramRecord ReadPlcProgram(const Query& q, bool with_request) {
+  PlcProgramRecord p;
+  p.number = static_cast<uint32_t>(q.Int(0));  // CHECK: 1 .. 2^32 - 1
+  p.program_name = q.Text(1);
+  p.program_sha256 = q.Text(2);
+  p.workpiece_id = q.Text(3);
+  p.cell_name = q.Text(4);
+  p.cell_version = static_cast<int32_t>(q.Int(5));
+  p.updated_unix_ms = q.Int(6);
+  p.updated_by = q.Text(7);
+  if (with_request) p.request = q.Blob(8);
+  return p;
+}
+
+}  // namespace
+
+PlcProgramRecord Store::PutPlcProgram(PlcProgramRecord program) {
+  if (program.number == 0) ThrowInvalid("number", "is 0, expected 1 to 4294967295");
+  if (program.cell_version < 0) {
+    ThrowInvalid("cellVersion", "is " + std::to_string(program.cell_version) +
+                                    ", expected 0 (the latest) or a stored version");
+  }
+  if (program.cell_name.empty() && program.cell_version != 0) {
+    ThrowInvalid("cellVersion", "is " + std::to_string(program.cell_version) +
+                                    " but cellName is empty (an inline cell has no version)");
+  }
+  CheckNonNegative(program.updated_unix_ms, "updatedUnixMs");
+  if (program.updated_unix_ms == 0) program.updated_unix_ms = NowUnixMs();
+  std::lock_guard lock(impl_->mu);
+  Transaction tx(impl_->db);
+  if (!program.workpiece_id.empty()) {
+    Query q(impl_->workpiece_exists);
+    q.BindText(1, program.workpiece_id);
+    if (!q.Step()) {
+      throw Error(ErrorCode::kNotFound, "workpieceId",
+                  "no workpiece " + Quoted(program.workpiece_id));
+    }
+  }
+  if (!program.cell_name.empty()) {
+    CheckCellName(program.cell_name);
+    Query q(impl_->get_cell);
+    q.BindText(1, program.cell_name).Bind(2, program.cell_version);
+    if (!q.Step()) {
+      throw Error(
+          ErrorCode::kNotFound, program.cell_version == 0 ? "cellName" : "cellVersion",
+          "no cell " + Quoted(program.cell_name) +
+              (program.cell_version == 0 ? std::string()
+                                         : " at version " + std::to_string(program.cell_version)));
+    }
+  }
+  Query q(impl_->put_plc_program);
+  q.Bind(1, static_cast<int64_t>(program.number))
+      .BindText(2, program.program_name)
+      .BindText(3, program.program_sha256)
+      .BindTextOrNull(4, program.workpiece_id)
+      .BindTextOrNull(5, program.cell_name)
+      .Bind(6, program.cell_version)
+      .BindBlob(7, program.request)
+      .Bind(8, program.updated_unix_ms)
+      .BindText(9, program.updated_by);
+  q.Run();
+  tx.Commit();
+  return program;
+}
+
+std::optional<PlcProgramRecord> Store::GetPlcProgram(uint32_t number) {
+  std::lock_guard lock(impl_->mu);
+  Query q(impl_->get_plc_program);
+  q.Bind(1, static_cast<int64_t>(number));
+  if (!q.Step()) return std::nullopt;
+  return ReadPlcProgram(q, /*with_request=*/true);
+}
+
+std::vector<PlcProgramRecord> Store::ListPlcPrograms() {
+  std::lock_guard lock(impl_->mu);
+  Query q(impl_->list_plc_programs);
+  std::vector<PlcProgramRecord> out;
+  while (q.Step()) out.push_back(ReadPlcProgram(q, /*with_request=*/false));
+  return out;
+}
+
+bool Store::DeletePlcProgram(uint32_t number) {
+  std::lock_guard lock(impl_->mu);
+  Query q(impl_->delete_plc_program);
+  q.Bind(1, static_cast<int64_t>(number));
+  q.Run();
+  return impl_->Changed();
 }
 
 std::optional<std::string> Store::GetProgram(const std::string& sha256) {

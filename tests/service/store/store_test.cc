@@ -508,7 +508,7 @@ TEST_F(JobStore, KeepsTheDatabaseInWriteAheadLogMode) {
   store().CreateJob(MakeJob("r"), "p");
   // Asked of SQLite on a connection of its own: the journal mode is a property of the file.
   EXPECT_EQ(SqliteText(db_path(), "PRAGMA journal_mode"), "wal");
-  EXPECT_EQ(SqliteText(db_path(), "PRAGMA user_version"), "1");
+  EXPECT_EQ(SqliteText(db_path(), "PRAGMA user_version"), "2");
   EXPECT_EQ(SqliteText(db_path(), "SELECT count(*) FROM jobs"), "1");
 }
 
@@ -533,10 +533,10 @@ TEST_F(JobStore, RefusesASqliteDatabaseThatIsNotAStore) {
 TEST_F(JobStore, RefusesAStoreWrittenWithANewerSchema) {
   store().CreateJob(MakeJob("r"), "p");
   store_.reset();
-  SqliteText(db_path(), "PRAGMA user_version = 2");
+  SqliteText(db_path(), "PRAGMA user_version = 3");
   const std::string msg = ExpectError(ErrorCode::kFailedPrecondition, db_path().string(),
                                       [&] { Store::Open(dir_.path()); });
-  EXPECT_NE(msg.find("version 2"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("version 3"), std::string::npos) << msg;
   EXPECT_EQ(SqliteText(db_path(), "SELECT count(*) FROM jobs"), "1");
 }
 
@@ -737,6 +737,102 @@ TEST_F(JobStore, KeepsEveryJobFromConcurrentWriters) {
     for (const auto& job : s.ListJobs({}, kMaxPageSize, token, &token)) listed.insert(job.id);
   } while (!token.empty());
   EXPECT_EQ(listed, all);
+}
+
+// --- What the cell PLC needs: job numbers and stored programs
+
+TEST_F(JobStore, NumbersJobsInCreationOrderAndFindsThemByNumber) {
+  const JobRecord a = store().CreateJob(MakeJob("a"), "p");
+  JobRecord b_in = MakeJob("b");
+  b_in.plc_program = 7;
+  const JobRecord b = store().CreateJob(b_in, "p");
+  EXPECT_EQ(a.plc_number, 1u);
+  EXPECT_EQ(b.plc_number, 2u);
+  EXPECT_EQ(store().GetJob(b.id)->plc_number, 2u);
+  EXPECT_EQ(store().GetJob(b.id)->plc_program, 7u);
+  EXPECT_EQ(store().GetJob(a.id)->plc_program, 0u);
+  EXPECT_EQ(store().JobIdOfPlcNumber(1), a.id);
+  EXPECT_EQ(store().JobIdOfPlcNumber(2), b.id);
+  EXPECT_FALSE(store().JobIdOfPlcNumber(3).has_value());
+  std::string next;
+  const auto listed = store().ListJobs({}, 0, "", &next);
+  ASSERT_EQ(listed.size(), 2u);
+  EXPECT_EQ(listed[0].plc_number, 2u);  // newest first
+}
+
+TEST_F(JobStore, NeverReusesAJobNumberOfAPrunedJob) {
+  const JobRecord a = store().CreateJob(MakeJob("a"), "p");
+  store().FinishJob(a.id, JobState::kSucceeded, kVerdictPass, "r", "", "");
+  store().set_options({.max_finished_jobs = 1});
+  const JobRecord b = store().CreateJob(MakeJob("b"), "p");
+  store().FinishJob(b.id, JobState::kSucceeded, kVerdictPass, "r", "", "");
+  ASSERT_EQ(store().Prune(0), 1);  // a goes
+  EXPECT_FALSE(store().JobIdOfPlcNumber(a.plc_number).has_value());
+  const JobRecord c = store().CreateJob(MakeJob("c"), "p");
+  EXPECT_EQ(c.plc_number, 3u);  // not 1 again: a PLC holding 1 must not reach c
+  EXPECT_EQ(SqliteText(db_path(), "SELECT count(*) FROM job_plc"), "2");
+}
+
+TEST_F(JobStore, MigratesAVersion1StoreNumberingItsJobsInCreationOrder) {
+  const std::string later = store().CreateJob(MakeJob("later", 200), "p").id;
+  const std::string earlier = store().CreateJob(MakeJob("earlier", 100), "p").id;
+  store_.reset();
+  // What a version 1 store is: the same tables without the PLC ones.
+  SqliteText(db_path(), "DROP TABLE job_plc; DROP TABLE plc_programs; PRAGMA user_version = 1");
+  store_ = Store::Open(dir_.path());
+  EXPECT_EQ(SqliteText(db_path(), "PRAGMA user_version"), "2");
+  EXPECT_EQ(store().GetJob(earlier)->plc_number, 1u);
+  EXPECT_EQ(store().GetJob(later)->plc_number, 2u);
+  EXPECT_EQ(store().CreateJob(MakeJob("new"), "p").plc_number, 3u);
+}
+
+TEST_F(JobStore, StoresReplacesListsAndDeletesPlcPrograms) {
+  PlcProgramRecord p;
+  p.number = 12;
+  p.program_name = "faucet-side";
+  p.program_sha256 = Sha256Hex("program");
+  p.request = std::string("req\0uest", 8);
+  p.updated_by = "operator";
+  const PlcProgramRecord stored = store().PutPlcProgram(p);
+  EXPECT_GT(stored.updated_unix_ms, 0);
+  auto got = store().GetPlcProgram(12);
+  ASSERT_TRUE(got.has_value());
+  EXPECT_EQ(got->request, p.request);
+  EXPECT_EQ(got->program_name, "faucet-side");
+  EXPECT_TRUE(got->workpiece_id.empty());
+  p.program_name = "faucet-side-v2";
+  p.request = "other";
+  store().PutPlcProgram(p);
+  EXPECT_EQ(store().GetPlcProgram(12)->request, "other");
+  p.number = 3;
+  store().PutPlcProgram(p);
+  const auto all = store().ListPlcPrograms();
+  ASSERT_EQ(all.size(), 2u);
+  EXPECT_EQ(all[0].number, 3u);
+  EXPECT_EQ(all[1].number, 12u);
+  EXPECT_TRUE(all[1].request.empty());  // listings leave the bytes out
+  EXPECT_EQ(all[1].program_name, "faucet-side-v2");
+  EXPECT_TRUE(store().DeletePlcProgram(12));
+  EXPECT_FALSE(store().DeletePlcProgram(12));
+  EXPECT_FALSE(store().GetPlcProgram(12).has_value());
+}
+
+TEST_F(JobStore, ChecksWhatAPlcProgramRefersTo) {
+  PlcProgramRecord p;
+  p.number = 0;
+  ExpectError(ErrorCode::kInvalidArgument, "number", [&] { store().PutPlcProgram(p); });
+  p.number = 1;
+  p.workpiece_id = std::string(64, 'a');
+  ExpectError(ErrorCode::kNotFound, "workpieceId", [&] { store().PutPlcProgram(p); });
+  p.workpiece_id.clear();
+  p.cell_name = "cell-a";
+  ExpectError(ErrorCode::kNotFound, "cellName", [&] { store().PutPlcProgram(p); });
+  store().PutCell("cell-a", "spec");
+  p.cell_version = 2;
+  ExpectError(ErrorCode::kNotFound, "cellVersion", [&] { store().PutPlcProgram(p); });
+  p.cell_version = 0;
+  EXPECT_EQ(store().PutPlcProgram(p).cell_name, "cell-a");
+  EXPECT_EQ(store().ListPlcPrograms().size(), 1u);  // only the last one was stored
 }
 
 TEST(NewJobId, IsJAndSixteenHexDigitsAndDiffersEachTime) {

@@ -93,6 +93,22 @@ struct JobRecord {
   std::string submitted_by;
   int64_t created_unix_ms = 0, updated_unix_ms = 0, finished_unix_ms = 0;  // finished: 0 until
   bool cancel_requested = false;
+  // The job's number for PLCs, set by CreateJob: 1, 2, ... in creation order, never reused
+  // (0 only past 2^32 jobs, which a 32-bit register cannot name).
+  uint32_t plc_number = 0;
+  uint32_t plc_program = 0;  // the PLC program (PlcProgramRecord::number) it came from; 0: none
+};
+
+// A submission stored under a number for the cell PLC's Validate command.
+struct PlcProgramRecord {
+  uint32_t number = 0;  // 1 .. 2^32 - 1
+  std::string program_name, program_sha256;
+  std::string workpiece_id;     // a stored workpiece, or empty for an inline one
+  std::string cell_name;        // a stored cell, or empty for an inline one
+  int32_t cell_version = 0;     // 0: the latest at each Validate
+  std::string request;          // opaque bytes (empty in ListPlcPrograms)
+  int64_t updated_unix_ms = 0;  // 0 on put: now
+  std::string updated_by;
 };
 
 struct AuditRecord {
@@ -161,17 +177,20 @@ class Store {
   // --- Programs and jobs.
   // Stores a new queued job and its program (content-addressed, stored once), durable when it
   // returns. Of `job`, the store keeps id (or makes one), idempotency_key, request_sha256,
-  // workpiece_id, cell_name, cell_version, program_name, request, points_total, submitted_by and
-  // created_unix_ms (0: now); it computes program_sha256 (a non-empty given one must match) and
-  // starts every other field afresh. References are checked: an unknown workpiece, cell or cell
-  // version is kNotFound naming "workpieceId", "cellName" or "cellVersion". If the idempotency key
-  // is already used: the same request_sha256 returns the existing job with *existing = true
-  // (nothing written); a different one throws Error{kFailedPrecondition, "idempotencyKey", "... was
-  // used for a different request (job <id>)"}. A key is remembered as long as its job is retained.
-  // `existing` may be null. Returns the stored record, request bytes included.
+  // workpiece_id, cell_name, cell_version, program_name, request, points_total, submitted_by,
+  // plc_program and created_unix_ms (0: now); it assigns plc_number, computes program_sha256 (a
+  // non-empty given one must match) and starts every other field afresh. References are checked: an
+  // unknown workpiece, cell or cell version is kNotFound naming "workpieceId", "cellName" or
+  // "cellVersion". If the idempotency key is already used: the same request_sha256 returns the
+  // existing job with *existing = true (nothing written); a different one throws
+  // Error{kFailedPrecondition, "idempotencyKey", "... was used for a different request (job
+  // <id>)"}. A key is remembered as long as its job is retained. `existing` may be null. Returns
+  // the stored record, request bytes included.
   JobRecord CreateJob(JobRecord job, const std::string& program_bytes, bool* existing = nullptr);
   std::optional<std::string> GetProgram(const std::string& sha256);
   std::optional<JobRecord> GetJob(const std::string& id);  // with request and result bytes
+  // The id of the job with this PLC number; nullopt if there is none (or it was pruned).
+  std::optional<std::string> JobIdOfPlcNumber(uint32_t number);
 
   // State changes. Each names the job as "jobId": kNotFound for an unknown id, and
   // kFailedPrecondition for a change that the job's state refuses (the message says the state).
@@ -206,6 +225,15 @@ class Store {
   int64_t CountJobs(const JobFilter& filter);
   // Queued and running jobs, oldest first (the order they were submitted), with request bytes.
   std::vector<JobRecord> JobsToResume();
+
+  // --- PLC programs: replaced by number, durable when PutPlcProgram returns. References are
+  // checked: an unknown workpiece is kNotFound "workpieceId", an unknown cell "cellName" (or
+  // "cellVersion" for a missing version); number 0 is kInvalidArgument "number". Returns what
+  // was stored (updated_unix_ms filled in). Never pruned: they are the cell's configuration.
+  PlcProgramRecord PutPlcProgram(PlcProgramRecord program);
+  std::optional<PlcProgramRecord> GetPlcProgram(uint32_t number);  // with the request
+  std::vector<PlcProgramRecord> ListPlcPrograms();                 // by number, without requests
+  bool DeletePlcProgram(uint32_t number);                          // false: there was none
 
   // --- Audit log: append-only and durable when AppendAudit returns. Never pruned: it is the
   // record of every release and refusal, so it outlives the jobs it names (job_id is therefore
