@@ -1,7 +1,8 @@
 # surfgrind::drivers — the controller link: the ControllerLink lifecycle, the loopback and
-# directory links, and the ABB RAPID / KUKA KRL program writers. Plain C++ (Eigen, spdlog): it
-# knows nothing of sim_core or protobuf.
+# directory links, and the ABB RAPID / KUKA KRL program writers; the sample sources and the field
+# buses' one BusError. Plain C++ (Eigen, spdlog): it knows nothing of sim_core or protobuf.
 add_library(surfgrind_drivers STATIC
+  src/bus_error.cc
   src/controller_link.cc
   src/directory_link.cc
   src/krl_program.cc

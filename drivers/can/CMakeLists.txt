@@ -2,7 +2,6 @@
 # cannelloni (UDP), in-process loopback and candump-replay implementations, the surfgrind frame
 # layout (pose, force, heartbeat) and the link lifecycle. Plain C++: no simulation inside.
 add_library(surfgrind_drivers_can STATIC
-  src/bus_error.cc
   src/can_bus.cc
   src/can_frame.cc
   src/can_link.cc

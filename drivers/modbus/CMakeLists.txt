@@ -3,7 +3,6 @@
 # Plain C++ on libmodbus (no simulation, no protobuf); docs/PROTOCOLS.md, "# Modbus", has the
 # register map and the handshake.
 add_library(surfgrind_drivers_modbus STATIC
-  src/bus_error.cc
   src/codec.cc
   src/handshake_server.cc
   src/poller.cc

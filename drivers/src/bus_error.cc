@@ -1,6 +1,6 @@
-#include "surfgrind/drivers/can/bus_error.h"
+#include "surfgrind/drivers/bus_error.h"
 
-namespace surfgrind::drivers::can {
+namespace surfgrind::drivers {
 
 const char* BusErrorCodeName(BusErrorCode code) {
   switch (code) {
@@ -14,10 +14,12 @@ const char* BusErrorCodeName(BusErrorCode code) {
       return "refused";
     case BusErrorCode::kWouldBlock:
       return "would-block";
+    case BusErrorCode::kUnavailable:
+      return "unavailable";
     case BusErrorCode::kIo:
       return "io";
   }
   return "unknown";
 }
 
-}  // namespace surfgrind::drivers::can
+}  // namespace surfgrind::drivers
