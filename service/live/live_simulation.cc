@@ -35,6 +35,8 @@ const char* LiveAlertName(LiveAlert::Kind kind) {
       return "gouge";
     case LiveAlert::Kind::kUndercutLeft:
       return "undercut";
+    case LiveAlert::Kind::kLink:
+      return "link";
   }
   return "?";
 }
@@ -66,7 +68,8 @@ sim::Assessment LiveSimulation::Assess() {
   return last_;
 }
 
-LiveUpdate LiveSimulation::Feed(const Eigen::Isometry3d& X_WC, double force_n, double dt_s) {
+LiveUpdate LiveSimulation::Feed(const Eigen::Isometry3d& X_WC, double force_n, double dt_s,
+                                uint64_t missed) {
   if (!X_WC.matrix().allFinite()) ThrowInvalid("pose", "is not finite");
   if (!std::isfinite(force_n) || force_n < 0) {
     ThrowInvalid("force", "must be finite and >= 0, got " + FormatNumber(force_n));
@@ -100,16 +103,34 @@ LiveUpdate LiveSimulation::Feed(const Eigen::Isometry3d& X_WC, double force_n, d
   const Eigen::Quaterniond q(X_WC.rotation());
   u.pose_deviation_deg = q.angularDistance(planned.q_WC) * 180.0 / M_PI;
 
+  const Eigen::Quaterniond q_WC = q.normalized();
+  int steps = 1;
+  if (missed > 0 && have_last_ && dt_s > 0) {
+    const sim::DensifyOptions& dens = plan_.cell.densify;
+    const double by_mm = std::ceil((p - last_p_WC_).norm() / dens.max_step_mm - 1e-9);
+    const double by_deg =
+        std::ceil(last_q_WC_.angularDistance(q_WC) * 180.0 / M_PI / dens.max_step_deg - 1e-9);
+    const double by_samples = static_cast<double>(std::min<uint64_t>(missed, kMaxGapSteps)) + 1;
+    steps = static_cast<int>(
+        std::clamp(std::min(std::max(by_mm, by_deg), by_samples), 1.0, double{kMaxGapSteps}));
+  }
   sim::ContactPoint cp;
-  cp.p_WC = p;
-  cp.q_WC = q.normalized();
   cp.force_control = true;
-  cp.force_n = force_n;
-  cp.dwell_s = dt_s;
+  cp.dwell_s = dt_s / steps;
   cp.feed_mm_s = planned.feed_mm_s;
-  const sim::ContactPointResult r = sim_->Step(cp, static_cast<int>(best_k));
-  u.removed_mm3 = r.removed_mm3;
+  for (int s = 1; s <= steps; ++s) {
+    const double t = static_cast<double>(s) / steps;
+    cp.p_WC = s == steps ? p : Eigen::Vector3d(last_p_WC_ + t * (p - last_p_WC_));
+    cp.q_WC = s == steps ? q_WC : last_q_WC_.slerp(t, q_WC);
+    cp.force_n = s == steps ? force_n : last_force_n_ + t * (force_n - last_force_n_);
+    u.removed_mm3 += sim_->Step(cp, static_cast<int>(best_k)).removed_mm3;
+  }
+  u.steps = steps;
   u.total_removed_mm3 = sim_->removed_volume_mm3();
+  have_last_ = true;
+  last_p_WC_ = p;
+  last_q_WC_ = q_WC;
+  last_force_n_ = force_n;
 
   auto raise = [&](LiveAlert::Kind kind, std::string what) {
     LiveAlert a{kind, u.update, std::move(what)};

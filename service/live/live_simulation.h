@@ -43,12 +43,15 @@ struct LiveBands {
 };
 
 struct LiveAlert {
-  enum class Kind { kForce, kPose, kGouge, kUndercutLeft };
+  // kLink: the cell link or a source went to fault while the program ran (raised by the
+  // daemon's live runner, which watches the sources; the simulation never sees the bus).
+  enum class Kind { kForce, kPose, kGouge, kUndercutLeft, kLink };
   Kind kind;
   uint64_t update = 0;  // the update that raised it
   std::string what;
 };
-const char* LiveAlertName(LiveAlert::Kind kind);  // "force", "pose", "gouge", "undercut"
+// "force", "pose", "gouge", "undercut", "link".
+const char* LiveAlertName(LiveAlert::Kind kind);
 
 struct LiveUpdate {
   uint64_t update = 0;
@@ -58,6 +61,7 @@ struct LiveUpdate {
   int planned_point = -1;      // its index in the densified program
   double pose_deviation_mm = 0, pose_deviation_deg = 0;
   double removed_mm3 = 0;         // this update
+  int steps = 1;                  // contact steps it took (more when a gap was interpolated)
   double total_removed_mm3 = 0;   // since the start
   bool assessed = false;          // `assessment` is from this update
   sim::Assessment assessment;     // over the toleranced patches, the latest
@@ -74,7 +78,17 @@ class LiveSimulation {
 
   // One measured sample: the contact frame, the measured normal force (N) and the time since
   // the previous sample (s), which is the dwell of this contact point.
-  LiveUpdate Feed(const Eigen::Isometry3d& X_WC, double force_n, double dt_s);
+  //
+  // `missed`: how many samples should have come since the previous one and did not (lost on
+  // the bus, or skipped by a busy reader). The wheel went on along the path meanwhile, so the
+  // gap's dwell is spread over the stretch from the previous sample to this one instead of
+  // landing at this point: the contact is interpolated (position linearly, orientation by
+  // slerp, force linearly) in missed + 1 steps, or fewer where the stretch takes fewer steps
+  // of the program's densification (cell densify max_step_mm / max_step_deg), and at most
+  // kMaxGapSteps, each with dt_s / steps of dwell. A contact that stood still over the gap stays
+  // one step: a real dwell. The planned-point match and the alerts are those of this sample.
+  LiveUpdate Feed(const Eigen::Isometry3d& X_WC, double force_n, double dt_s, uint64_t missed = 0);
+  static constexpr int kMaxGapSteps = 200;
 
   // At the end of the program: the final assessment; raises kUndercutLeft if toleranced
   // surfels stayed above the band (during the run, undercut is only material not ground yet).
@@ -95,6 +109,11 @@ class LiveSimulation {
   sim::SurfelArray<float> d_tol_;     // scratch: d on toleranced patches, 0 (ok) elsewhere
   sim::Assessment last_;
   size_t cursor_ = 0;  // the planned point matched last: the search goes on from here
+  // The previous sample's contact and force (the start of an interpolated gap).
+  bool have_last_ = false;
+  Eigen::Vector3d last_p_WC_ = Eigen::Vector3d::Zero();
+  Eigen::Quaterniond last_q_WC_ = Eigen::Quaterniond::Identity();
+  double last_force_n_ = 0;
   uint64_t updates_ = 0;
   bool force_out_ = false, pose_out_ = false, gouge_seen_ = false;
   sim::Assessment Assess();

@@ -3,7 +3,9 @@
 // in real time, sampled at the controller's rate (default 250 Hz), each sample the tool pose
 // (the inverse of the daemon's calibration) and the measured normal force (the planned force,
 // scaled, with Gaussian noise), and the cell's heartbeat every 100 ms. Dropouts, a transport
-// latency and a fault in the heartbeat are injected on request. Frames: docs/PROTOCOLS.md "# CAN".
+// latency and a fault are injected on request: the heartbeat says fault, or the cell goes silent
+// (nothing reaches the bus: a pulled cable), from a sample on, for a while or to the end.
+// Frames: docs/PROTOCOLS.md "# CAN".
 //
 // Timing (why real time): the daemon takes each sample's dwell from when it arrived, so the
 // program runs at its own speed whatever the rate; the rate only sets how often it is sampled.
@@ -11,6 +13,7 @@
 // the sum of the dwells so far) holds t, so each point is held for its dwell and the samples'
 // intervals add up to the program's duration.
 #include <CLI/CLI.hpp>
+#include <algorithm>
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
@@ -47,8 +50,10 @@ struct Options {
   double force_noise_n = 0;
   double dropout = 0;
   double latency_ms = 0;
-  long long fault_at = -1;  // the first sample whose heartbeat says fault; -1: never
-  double lead_in_ms = 300;  // heartbeats only, before the first sample
+  long long fault_at = -1;               // the first sample of the fault; -1: never
+  double fault_ms = 0;                   // how long it lasts; 0: to the end
+  std::string fault_kind = "heartbeat";  // or "silence"
+  double lead_in_ms = 300;               // heartbeats only, before the first sample
   unsigned seed = 1;
   uint32_t base_id = 0x120;
   bool fd = false;
@@ -111,7 +116,7 @@ std::vector<sim::ContactPoint> ContactPointsOf(const std::string& job_file) {
 }
 
 struct Stats {
-  uint64_t samples = 0, sent = 0, dropped = 0, heartbeats = 0, send_errors = 0;
+  uint64_t samples = 0, sent = 0, dropped = 0, heartbeats = 0, send_errors = 0, silenced = 0;
 };
 
 class Rig {
@@ -144,20 +149,25 @@ class Rig {
     std::bernoulli_distribution drop(o_.dropout);
     std::normal_distribution<double> noise(0.0, o_.force_noise_n);
     size_t cursor = 0;
+    const double fault_start_s = static_cast<double>(std::max(0LL, o_.fault_at)) * period_s;
     for (uint64_t k = 0;; ++k) {
       // The last sample comes exactly at the end, so the intervals add up to the program.
       const double t_s = std::min(static_cast<double>(k) * period_s, t_end);
       while (cursor + 1 < points.size() && end_s[cursor] < t_s) ++cursor;
       const sim::ContactPoint& cp = points[cursor];
-      const bool fault = o_.fault_at >= 0 && k >= static_cast<uint64_t>(o_.fault_at);
+      const bool fault = o_.fault_at >= 0 && k >= static_cast<uint64_t>(o_.fault_at) &&
+                         (o_.fault_ms <= 0 || t_s < fault_start_s + o_.fault_ms / 1000.0);
+      const bool silent = fault && o_.fault_kind == "silence";
       std::this_thread::sleep_until(at(t_s));
-      Heartbeat(fault ? can::CellStatus::kFault : can::CellStatus::kOk);
+      Heartbeat(fault && !silent ? can::CellStatus::kFault : can::CellStatus::kOk, !silent);
       ++stats_.samples;
       // A lost sample still takes its counters, as a frame lost on the bus would.
       const uint8_t pose_counter = pose_counter_++, force_counter = force_counter_++;
       const double measured_n =
           o_.force_scale * cp.force_n + (o_.force_noise_n > 0 ? noise(rng_) : 0.0);
-      if (o_.dropout > 0 && drop(rng_)) {
+      if (silent) {
+        ++stats_.silenced;
+      } else if (o_.dropout > 0 && drop(rng_)) {
         ++stats_.dropped;
       } else {
         Eigen::Isometry3d X_WC = Eigen::Isometry3d::Identity();
@@ -187,14 +197,14 @@ class Rig {
   }
 
  private:
-  // Sends the heartbeat when it is due.
-  void Heartbeat(can::CellStatus status) {
+  // Sends the heartbeat when it is due (a silent cell's is lost: it takes its counter).
+  void Heartbeat(can::CellStatus status, bool send = true) {
     if (Clock::now() < next_heartbeat_) return;
     next_heartbeat_ += std::chrono::milliseconds(100);
     can::HeartbeatMessage hb;
     hb.counter = heartbeat_counter_++;
     hb.status = status;
-    if (SendAll({can::EncodeHeartbeat(layout_, hb)})) ++stats_.heartbeats;
+    if (send && SendAll({can::EncodeHeartbeat(layout_, hb)})) ++stats_.heartbeats;
   }
 
   // One datagram for the frames (cannelloni batches them until Flush). A lost datagram is
@@ -251,7 +261,13 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(0.0, 1.0));
   app.add_option("--latency-ms", o.latency_ms, "every sample leaves this long after its time")
       ->check(CLI::Range(0.0, 10000.0));
-  app.add_option("--fault-at", o.fault_at, "the heartbeat says fault from this sample on");
+  app.add_option("--fault-at", o.fault_at, "the fault starts at this sample");
+  app.add_option("--fault-ms", o.fault_ms, "the fault clears after this long (0: it lasts)")
+      ->check(CLI::Range(0.0, 3600000.0));
+  app.add_option("--fault-kind", o.fault_kind,
+                 "heartbeat (it says fault, samples go on) or silence (nothing is sent)")
+      ->check(CLI::IsMember({"heartbeat", "silence"}))
+      ->capture_default_str();
   app.add_option("--lead-in-ms", o.lead_in_ms, "heartbeats alone before the first sample")
       ->check(CLI::Range(0.0, 60000.0))
       ->capture_default_str();
@@ -306,10 +322,11 @@ int main(int argc, char** argv) {
     if (!o.quiet) {
       std::printf(
           "surfgrind-rig: done: %llu samples, %llu sent, %llu dropped, %llu heartbeats, "
-          "%llu send errors\n",
+          "%llu send errors, %llu silenced\n",
           static_cast<unsigned long long>(s.samples), static_cast<unsigned long long>(s.sent),
           static_cast<unsigned long long>(s.dropped), static_cast<unsigned long long>(s.heartbeats),
-          static_cast<unsigned long long>(s.send_errors));
+          static_cast<unsigned long long>(s.send_errors),
+          static_cast<unsigned long long>(s.silenced));
     }
     return service::kExitOk;
   } catch (const Error& e) {

@@ -33,3 +33,11 @@ add_test(NAME rig_live_end_to_end
                  --daemon $<TARGET_FILE:surfgrindd> --rig $<TARGET_FILE:surfgrind-rig>
                  --source ${PROJECT_SOURCE_DIR})
 set_tests_properties(rig_live_end_to_end PROPERTIES TIMEOUT 300)
+
+# Live mode under faults: kill -9 during live mode (the as-ground checkpoints survive), and the
+# rig's dropout, latency, silence and heartbeat fault.
+add_test(NAME live_faults_end_to_end
+         COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/live_faults_test.py
+                 --daemon $<TARGET_FILE:surfgrindd> --rig $<TARGET_FILE:surfgrind-rig>
+                 --source ${PROJECT_SOURCE_DIR})
+set_tests_properties(live_faults_end_to_end PROPERTIES TIMEOUT 300)

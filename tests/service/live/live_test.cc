@@ -155,6 +155,90 @@ TEST(LiveSimulation, PoseOffTheProgramAlertsAndUndercutLeftAtTheEnd) {
   EXPECT_EQ(end.alerts[0].kind, LiveAlert::Kind::kUndercutLeft);
 }
 
+// The largest |d| difference between two predictions, and the deepest removal of the first
+// from the 0.2 mm stock, mm.
+float MaxDifference(const sim::SurfelState& a, const sim::SurfelState& b) {
+  float worst = 0;
+  for (size_t i = 0; i < a.d_mm.size(); ++i) {
+    if (std::isnan(a.d_mm[i]) || std::isnan(b.d_mm[i])) continue;
+    worst = std::max(worst, std::abs(a.d_mm[i] - b.d_mm[i]));
+  }
+  return worst;
+}
+float Depth(const sim::SurfelState& s) {
+  float lowest = 1;
+  for (float d : s.d_mm) {
+    if (!std::isnan(d)) lowest = std::min(lowest, d);
+  }
+  return 0.2f - lowest;
+}
+
+TEST(LiveSimulation, AGapsDwellIsSpreadAlongThePathItSkipped) {
+  // Every tenth planned point arrives, with the time since the last one (the dwell of the nine
+  // it skipped and its own) and the count of samples missed: the prediction is the one that saw
+  // every point. Without the count the whole dwell lands at the points that arrived: a row of
+  // deep spots.
+  const Plan p = MakePlan();
+  const auto& pts = p.prepared.points;
+  LiveSimulation all(*p.model, p.prepared), gaps(*p.model, p.prepared),
+      dumped(*p.model, p.prepared);
+  double since = 0;
+  for (size_t k = 0; k < pts.size(); ++k) {
+    all.Feed(FrameOf(pts[k]), pts[k].force_n, pts[k].dwell_s);
+    since += pts[k].dwell_s;
+    if (k % 10 != 0 && k + 1 != pts.size()) continue;
+    const uint64_t missed = k == 0 ? 0 : (k % 10 == 0 ? 9 : k % 10 - 1);
+    const LiveUpdate u = gaps.Feed(FrameOf(pts[k]), pts[k].force_n, since, missed);
+    dumped.Feed(FrameOf(pts[k]), pts[k].force_n, since);
+    // 10 points 0.25 mm apart (the plan's densification) are 10 steps of the same spacing.
+    if (k > 0) {
+      EXPECT_EQ(u.steps, static_cast<int>(missed) + 1) << k;
+    }
+    since = 0;
+  }
+  EXPECT_EQ(gaps.updates(), pts.size() / 10 + 1);
+  const float depth = Depth(all.state());
+  ASSERT_GT(depth, 0.01f);
+  EXPECT_NEAR(gaps.total_removed_mm3(), all.total_removed_mm3(), 0.01 * all.total_removed_mm3());
+  EXPECT_LT(MaxDifference(gaps.state(), all.state()), 0.05f * depth);
+  EXPECT_GT(MaxDifference(dumped.state(), all.state()), 0.15f * depth);
+}
+
+TEST(LiveSimulation, AContactThatStoodStillOverAGapDwellsThere) {
+  // Missed samples at one place are a real dwell: one step, as without the count.
+  const Plan p = MakePlan();
+  const Eigen::Isometry3d X = FrameOf(p.prepared.points[60]);
+  LiveSimulation with(*p.model, p.prepared), without(*p.model, p.prepared);
+  with.Feed(X, 20, 0);
+  without.Feed(X, 20, 0);
+  const LiveUpdate u = with.Feed(X, 20, 0.5, 124);
+  without.Feed(X, 20, 0.5);
+  EXPECT_EQ(u.steps, 1);
+  EXPECT_GT(u.removed_mm3, 0);
+  EXPECT_EQ(MaxDifference(with.state(), without.state()), 0.0f);
+}
+
+TEST(LiveSimulation, AGapTakesTheFewerOfItsSamplesAndItsLengthInSteps) {
+  const Plan p = MakePlan();
+  const auto& pts = p.prepared.points;
+  const double step_mm = p.prepared.cell.densify.max_step_mm;
+  auto steps = [&](size_t from, size_t to, uint64_t missed) {
+    LiveSimulation live(*p.model, p.prepared);
+    live.Feed(FrameOf(pts[from]), 20, 0);
+    return live.Feed(FrameOf(pts[to]), 20, 0.1, missed).steps;
+  };
+  const double length_mm = (pts[100].p_WC - pts[0].p_WC).norm();
+  ASSERT_GT(length_mm / step_mm, 50);
+  EXPECT_EQ(steps(0, 100, 5), 6);  // the samples
+  EXPECT_EQ(steps(0, 100, 10000), static_cast<int>(std::ceil(length_mm / step_mm - 1e-9)));
+  EXPECT_EQ(steps(0, 1, 0), 1);  // nothing missed: one step, however far
+  // The whole program in one gap: at most kMaxGapSteps.
+  const double whole_mm = (pts.back().p_WC - pts.front().p_WC).norm();
+  EXPECT_EQ(steps(0, pts.size() - 1, 10000),
+            std::min(LiveSimulation::kMaxGapSteps,
+                     static_cast<int>(std::ceil(whole_mm / step_mm - 1e-9))));
+}
+
 TEST(LiveSimulation, BadSamplesAreRefusedWithTheField) {
   const Plan p = MakePlan();
   LiveSimulation live(*p.model, p.prepared);
