@@ -28,12 +28,13 @@ target_link_libraries(surfgrind_live PUBLIC surfgrind::job PRIVATE surfgrind_war
 
 # The daemon: the gRPC services over the job manager, the store and the controller link.
 add_library(surfgrind_daemon STATIC daemon/job_manager.cc daemon/server.cc daemon/log_context.cc
-                             daemon/live_runner.cc)
+                             daemon/live_runner.cc daemon/plc_handshake.cc
+                             daemon/cell_link.cc)
 add_library(surfgrind::daemon ALIAS surfgrind_daemon)
 target_include_directories(surfgrind_daemon PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(surfgrind_daemon
   PUBLIC surfgrind::job surfgrind::live surfgrind::grpc surfgrind::store surfgrind::drivers
-         surfgrind::metrics
+         surfgrind::drivers_modbus surfgrind::drivers_can surfgrind::config surfgrind::metrics
          gRPC::grpc++ gRPC::grpc++_reflection spdlog::spdlog
   PRIVATE surfgrind_warnings)
 

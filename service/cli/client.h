@@ -51,6 +51,7 @@ class Client {
   v1::JobService::Stub& jobs() const { return *jobs_; }
   v1::ErrorQueryService::Stub& queries() const { return *queries_; }
   v1::ReleaseService::Stub& releases() const { return *releases_; }
+  v1::PlcProgramService::Stub& plc_programs() const { return *plc_programs_; }
   const ConnectionOptions& options() const { return options_; }
 
  private:
@@ -61,6 +62,7 @@ class Client {
   std::unique_ptr<v1::JobService::Stub> jobs_;
   std::unique_ptr<v1::ErrorQueryService::Stub> queries_;
   std::unique_ptr<v1::ReleaseService::Stub> releases_;
+  std::unique_ptr<v1::PlcProgramService::Stub> plc_programs_;
 };
 
 // gRPC's name of a status code ("FAILED_PRECONDITION").

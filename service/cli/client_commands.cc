@@ -364,8 +364,10 @@ uint64_t Download(const Client& client, const std::string& job_id, bool surfels,
 
 // ---------------------------------------------------------------------------------------------
 
-int RunSubmit(const Client& client, const ClientOptions& o) {
-  const service::JobFile job = service::LoadJobFile(o.job_path);
+// The submission of a job file: the flags' stored cell and workpiece, or the job's own (its
+// workpiece's files uploaded first). *workpiece_note says which, for the summary.
+v1::SubmitProgramRequest SubmissionOf(const Client& client, const ClientOptions& o,
+                                      const service::JobFile& job, std::string* workpiece_note) {
   if (!job.job.has_program()) ThrowInvalid("program", "is required to submit a job");
   v1::SubmitProgramRequest request;
   std::string cell_name;
@@ -381,24 +383,30 @@ int RunSubmit(const Client& client, const ClientOptions& o) {
     CheckFixturesSendable(job.job.cell(), "cell");
     *request.mutable_cell() = job.job.cell();
   }
-  std::string workpiece_note;
   if (!o.workpiece_id.empty()) {
     request.set_workpiece_id(o.workpiece_id);
-    workpiece_note = "given";
+    *workpiece_note = "given";
   } else if (!job.job.has_workpiece()) {
     ThrowInvalid("workpiece", "is required: in the job, or an uploaded one with --workpiece-id");
   } else if (NamesFiles(job.job.workpiece())) {
     const v1::CreateWorkpieceResponse up = Upload(client, job);
     request.set_workpiece_id(up.workpiece_id());
-    workpiece_note = std::string(up.existing() ? "uploaded before" : "uploaded") + ", " +
-                     std::to_string(up.step_bytes() + up.stock_mesh_bytes()) + " bytes of files";
+    *workpiece_note = std::string(up.existing() ? "uploaded before" : "uploaded") + ", " +
+                      std::to_string(up.step_bytes() + up.stock_mesh_bytes()) + " bytes of files";
   } else {
     *request.mutable_workpiece() = job.job.workpiece();
-    workpiece_note = "inline";
+    *workpiece_note = "inline";
   }
   *request.mutable_program() = job.job.program();
   if (job.job.has_tolerance()) *request.mutable_tolerance() = job.job.tolerance();
   request.set_idempotency_key(o.idempotency_key);
+  return request;
+}
+
+int RunSubmit(const Client& client, const ClientOptions& o) {
+  const service::JobFile job = service::LoadJobFile(o.job_path);
+  std::string workpiece_note;
+  const v1::SubmitProgramRequest request = SubmissionOf(client, o, job, &workpiece_note);
 
   const v1::SubmitProgramResponse response = client.Unary<v1::SubmitProgramResponse>(
       "SubmitProgram",
@@ -793,6 +801,75 @@ int RunCells(const Client& client, const ClientOptions& o, const CLI::App& cells
   return service::kExitOk;
 }
 
+void PrintPlcProgram(const v1::PlcProgram& p) {
+  std::printf(
+      "%-10u %-24s %.12s  %-20s %-21s %s\n", p.number(),
+      p.program_name().empty() ? "(unnamed)" : p.program_name().c_str(), p.program_sha256().c_str(),
+      p.cell_name().empty()
+          ? "(inline cell)"
+          : (p.cell_name() + (p.cell_version() == 0 ? std::string("@latest")
+                                                    : "@" + std::to_string(p.cell_version())))
+                .c_str(),
+      FormatUnixMs(p.updated_unix_ms()).c_str(), p.updated_by().c_str());
+}
+
+int RunPlc(const Client& client, const ClientOptions& o, const CLI::App& plc) {
+  const bool json = o.connection.json;
+  if (plc.got_subcommand("put")) {
+    const service::JobFile job = service::LoadJobFile(o.job_path);
+    std::string workpiece_note;
+    v1::PutPlcProgramRequest request;
+    request.set_number(o.number);
+    *request.mutable_submit() = SubmissionOf(client, o, job, &workpiece_note);
+    const auto r = client.Unary<v1::PlcProgram>("PutPlcProgram", [&](auto* ctx, auto* resp) {
+      return client.plc_programs().PutPlcProgram(ctx, request, resp);
+    });
+    if (json) {
+      std::fputs(JsonLine(r).c_str(), stdout);
+    } else {
+      std::printf("PLC program %u: '%s' sha256 %s (workpiece %s)\n", r.number(),
+                  r.program_name().c_str(), r.program_sha256().c_str(), workpiece_note.c_str());
+    }
+    return service::kExitOk;
+  }
+  if (plc.got_subcommand("get")) {
+    v1::GetPlcProgramRequest request;
+    request.set_number(o.number);
+    const auto r = client.Unary<v1::PlcProgram>("GetPlcProgram", [&](auto* ctx, auto* resp) {
+      return client.plc_programs().GetPlcProgram(ctx, request, resp);
+    });
+    std::cout << service::ToJson(r);
+    return service::kExitOk;
+  }
+  if (plc.got_subcommand("delete")) {
+    v1::DeletePlcProgramRequest request;
+    request.set_number(o.number);
+    const auto r =
+        client.Unary<v1::DeletePlcProgramResponse>("DeletePlcProgram", [&](auto* ctx, auto* resp) {
+          return client.plc_programs().DeletePlcProgram(ctx, request, resp);
+        });
+    if (json) {
+      std::fputs(JsonLine(r).c_str(), stdout);
+    } else {
+      std::printf("PLC program %u %s\n", o.number,
+                  r.deleted() ? "deleted" : "was not stored (nothing to delete)");
+    }
+    return service::kExitOk;
+  }
+  const auto r =
+      client.Unary<v1::ListPlcProgramsResponse>("ListPlcPrograms", [&](auto* ctx, auto* resp) {
+        return client.plc_programs().ListPlcPrograms(ctx, v1::ListPlcProgramsRequest(), resp);
+      });
+  if (json) {
+    std::cout << service::ToJson(r);
+    return service::kExitOk;
+  }
+  std::printf("%-10s %-24s %-13s %-20s %-21s %s\n", "NUMBER", "PROGRAM", "SHA256", "CELL",
+              "UPDATED", "BY");
+  for (const v1::PlcProgram& p : r.programs()) PrintPlcProgram(p);
+  return service::kExitOk;
+}
+
 void PrintWorkpiece(const v1::WorkpieceInfo& w) {
   std::printf("workpiece %s\n", w.workpiece_id().c_str());
   std::printf("  name       %s\n", w.name().c_str());
@@ -990,11 +1067,36 @@ void AddClientCommands(CLI::App& app, ClientOptions& o) {
   wget->add_option("id", o.id, "The workpiece id (SHA-256)")->required();
   AddConnectionOptions(wget, c);
   AddConnectionOptions(workpieces->add_subcommand("list", "Every uploaded workpiece"), c);
+
+  CLI::App* plc = app.add_subcommand(
+      "plc", "Programs stored by number for the cell PLC's Modbus Validate command");
+  plc->require_subcommand(1);
+  AddConnectionOptions(plc, c);
+  CLI::App* pput = plc->add_subcommand(
+      "put", "Store a job's submission under a number (replacing one there); checked as submit is");
+  pput->add_option("number", o.number, "The number the PLC names it by (1 .. 4294967295)")
+      ->required()
+      ->check(CLI::Range(1u, 4294967295u));
+  pput->add_option("job", o.job_path, "Job file (proto JSON) with workpiece, cell and program")
+      ->required();
+  pput->add_option("--workpiece-id", o.workpiece_id,
+                   "Use this uploaded workpiece instead of the job's");
+  pput->add_option("--cell", o.cell,
+                   "Use this stored cell (NAME: its latest version at each Validate)")
+      ->check(cell_ref);
+  AddConnectionOptions(pput, c);
+  CLI::App* pget = plc->add_subcommand("get", "A stored PLC program, its submission included");
+  pget->add_option("number", o.number, "The program's number")->required();
+  AddConnectionOptions(pget, c);
+  CLI::App* pdel = plc->add_subcommand("delete", "Delete a stored PLC program (idempotent)");
+  pdel->add_option("number", o.number, "The program's number")->required();
+  AddConnectionOptions(pdel, c);
+  AddConnectionOptions(plc->add_subcommand("list", "Every stored PLC program"), c);
 }
 
 bool RunClientCommand(const CLI::App& app, const ClientOptions& o, int* exit_code) {
-  static const char* kCommands[] = {"submit",  "watch", "result", "query",
-                                    "release", "jobs",  "cells",  "workpieces"};
+  static const char* kCommands[] = {"submit", "watch", "result",     "query", "release",
+                                    "jobs",   "cells", "workpieces", "plc"};
   const char* command = nullptr;
   for (const char* name : kCommands) {
     if (app.got_subcommand(name)) command = name;
@@ -1017,6 +1119,8 @@ bool RunClientCommand(const CLI::App& app, const ClientOptions& o, int* exit_cod
     *exit_code = RunJobs(client, o, sub);
   } else if (c == "cells") {
     *exit_code = RunCells(client, o, sub);
+  } else if (c == "plc") {
+    *exit_code = RunPlc(client, o, sub);
   } else {
     *exit_code = RunWorkpieces(client, o, sub);
   }

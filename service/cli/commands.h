@@ -72,9 +72,11 @@ struct ClientOptions {
   // cells, workpieces
   std::string name, id;
   uint32_t version = 0;
+  // plc
+  uint32_t number = 0;
 };
 
-// `surfgrind submit|watch|result|query|release|jobs|cells|workpieces`: the daemon's client.
+// `surfgrind submit|watch|result|query|release|jobs|cells|workpieces|plc`: the daemon's client.
 void AddClientCommands(CLI::App& app, ClientOptions& options);
 // Runs the client subcommand that `app` parsed and sets *exit_code; false if none was parsed.
 bool RunClientCommand(const CLI::App& app, const ClientOptions& options, int* exit_code);

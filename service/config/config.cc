@@ -3,6 +3,7 @@
 
 #include <toml++/toml.h>
 #include <algorithm>
+#include <climits>
 #include <cmath>
 #include <cstdio>
 #include <fstream>
@@ -11,6 +12,7 @@
 
 #include "config_internal.h"
 #include "surfgrind/config/config.h"
+#include "surfgrind/config/modbus.h"
 #include "surfgrind/sim/error.h"
 
 namespace surfgrind::config {
@@ -35,6 +37,10 @@ constexpr IntRange kMaxProgramPoints{1, 100000000};
 constexpr IntRange kMaxUploadMib{1, 16384};
 constexpr IntRange kPort{0, 65535};
 constexpr IntRange kBaseId{0, 0x7F8};  // an 11-bit block of 8: base_id + 7 <= 0x7FF
+// Keys whose limits are a driver's own (PollerConfig, BlockConfig, HandshakeServerConfig::
+// Validate, which Validate runs and whose messages name the key): read as any int, so that the
+// limit lives in one place and a value that does not fit an int is still refused, not cut.
+constexpr IntRange kDriverInt{INT_MIN, INT_MAX};
 // A unit quaternion read from a file: a few printed digits off is fine, a wrong value is not.
 constexpr double kQuatNormTolerance = 1e-3;
 
@@ -55,8 +61,34 @@ const std::vector<TableSpec>& Tables() {
       {"release", {"link", "directory"}},
       {"limits", {"max_program_points", "max_upload_mib"}},
       {"cell_link",
-       {"kind", "local_address", "local_port", "remote_address", "remote_port", "channel",
-        "base_id"}},
+       {"kind",
+        "local_address",
+        "local_port",
+        "remote_address",
+        "remote_port",
+        "channel",
+        "base_id",
+        "file",
+        "host",
+        "port",
+        "device",
+        "baud",
+        "parity",
+        "data_bits",
+        "stop_bits",
+        "rs485",
+        "unit_id",
+        "rate_hz",
+        "response_timeout_ms",
+        "byte_timeout_ms",
+        "reconnect_min_ms",
+        "reconnect_max_ms",
+        "stale_periods",
+        "pose_frame",
+        "blocks"}},
+      {"modbus_server",
+       {"enabled", "bind_address", "port", "max_clients", "word_order", "heartbeat_period_ms",
+        "plc_heartbeat_period_ms", "plc_stale_periods", "frame_timeout_ms", "idle_timeout_ms"}},
       {"calibration", {"mount", "x_tw", "x_bc", "x_bw", "x_tc"}},
   };
   return tables;
@@ -66,7 +98,11 @@ const std::vector<std::string_view> kLogFormats = {"text", "json"};
 const std::vector<std::string_view> kLogLevels = {"trace", "debug",    "info", "warn",
                                                   "error", "critical", "off"};
 const std::vector<std::string_view> kReleaseLinks = {"loopback", "directory"};
-const std::vector<std::string_view> kCellLinkKinds = {"", "cannelloni", "socketcan", "loopback"};
+const std::vector<std::string_view> kCellLinkKinds = {
+    "", "cannelloni", "socketcan", "loopback", "replay", "modbus-tcp", "modbus-rtu"};
+const std::vector<std::string_view> kBlockKeys = {"start_address", "count", "function", "fields"};
+const std::vector<std::string_view> kFieldKeys = {"name",       "offset", "type",
+                                                  "word_order", "scale",  "unit"};
 const std::vector<std::string_view> kMounts = {"part_on_robot", "wheel_on_robot"};
 constexpr std::string_view kRedacted = "<redacted>";
 
@@ -304,6 +340,85 @@ class Reader {
     }
   }
 
+  // A number: a float, or an integer taken as it is.
+  void Double(const toml::table* t, std::string_view table, std::string_view key,
+              double& out) const {
+    const std::string path = std::string(table) + "." + std::string(key);
+    if (t == nullptr) return;
+    const toml::node* n = t->get(key);
+    if (n == nullptr) return;
+    if (n->is_integer()) {
+      out = static_cast<double>(n->as_integer()->get());
+    } else if (n->is_floating_point()) {
+      out = n->as_floating_point()->get();
+    } else {
+      ThrowInvalid(Where(path), "must be a number, got " + TypeName(n->type()));
+    }
+  }
+
+  // The tables of an array of tables `path` ([[path]]), each with only `keys` and at least
+  // `required`; `what` says what an element holds, for the type error.
+  std::vector<const toml::table*> TableArray(const toml::node& node, const std::string& path,
+                                             const std::vector<std::string_view>& keys,
+                                             const std::vector<std::string_view>& required,
+                                             const std::string& what) const {
+    const toml::array* array = node.as_array();
+    if (array == nullptr) {
+      ThrowInvalid(Where(path), "must be an array of tables ([[" + path + "]] " + what + "), got " +
+                                    TypeName(node.type()));
+    }
+    std::vector<const toml::table*> out;
+    for (size_t i = 0; i < array->size(); ++i) {
+      const std::string at = path + "[" + std::to_string(i) + "]";
+      const toml::node& element = *array->get(i);
+      const toml::table* t = element.as_table();
+      if (t == nullptr) {
+        ThrowInvalid(Where(at), "must be a table (" + what + "), got " + TypeName(element.type()));
+      }
+      for (auto&& [k, v] : *t) {
+        if (std::find(keys.begin(), keys.end(), k.str()) == keys.end()) {
+          ThrowInvalid(Where(at + "." + std::string(k.str())),
+                       "unknown key" + DidYouMean(NearMisses(k.str(), keys)));
+        }
+      }
+      for (const std::string_view k : required) {
+        if (t->get(k) == nullptr) ThrowInvalid(Where(at + "." + std::string(k)), "is missing");
+      }
+      out.push_back(t);
+    }
+    return out;
+  }
+
+  // [[cell_link.blocks]] with their [[cell_link.blocks.fields]].
+  std::vector<ModbusBlock> Blocks(const toml::node& node, const std::string& path) const {
+    std::vector<ModbusBlock> out;
+    const auto blocks = TableArray(node, path, kBlockKeys, {"start_address", "count", "fields"},
+                                   "start_address, count, function, fields");
+    for (size_t i = 0; i < blocks.size(); ++i) {
+      const std::string at = path + "[" + std::to_string(i) + "]";
+      ModbusBlock b;
+      Int(blocks[i], at, "start_address", kDriverInt, b.start_address);
+      Int(blocks[i], at, "count", kDriverInt, b.count);
+      String(blocks[i], at, "function", b.function);
+      const auto fields =
+          TableArray(*blocks[i]->get("fields"), at + ".fields", kFieldKeys,
+                     {"name", "offset", "type"}, "name, offset, type, word_order, scale, unit");
+      for (size_t j = 0; j < fields.size(); ++j) {
+        const std::string fat = at + ".fields[" + std::to_string(j) + "]";
+        ModbusField f;
+        String(fields[j], fat, "name", f.name);
+        Int(fields[j], fat, "offset", kDriverInt, f.offset);
+        String(fields[j], fat, "type", f.type);
+        String(fields[j], fat, "word_order", f.word_order);
+        Double(fields[j], fat, "scale", f.scale);
+        String(fields[j], fat, "unit", f.unit);
+        b.fields.push_back(std::move(f));
+      }
+      out.push_back(std::move(b));
+    }
+    return out;
+  }
+
   // A transform [x, y, z, qw, qx, qy, qz]: seven numbers (integers are taken as they are).
   void Transform(const toml::table* t, std::string_view table, std::string_view key,
                  DaemonConfig::Transform& out) const {
@@ -520,6 +635,7 @@ void CheckKeys(const DaemonConfig& c) {
                  "must be a multiple of 8 (the block of 8 ids shares one filter), got " +
                      std::to_string(c.cell_link_base_id));
   }
+  ModbusServerConfigOf(c);  // HandshakeServerConfig::Validate, naming the modbus_server key
   CheckOneOf(o.Where("calibration.mount"), c.calibration_mount, kMounts);
   CheckTransform(o.Where("calibration.x_tw"), c.calibration_x_tw);
   CheckTransform(o.Where("calibration.x_bc"), c.calibration_x_bc);
@@ -527,8 +643,11 @@ void CheckKeys(const DaemonConfig& c) {
   CheckTransform(o.Where("calibration.x_tc"), c.calibration_x_tc);
 }
 
+bool IsWildcard(const ListenAddress& a) { return a.host == "0.0.0.0" || a.host == "::"; }
+
 // The rules between the cell_link keys: the kind's own keys set, every other at its default (a
-// key the kind does not use is a mistake, not something to ignore).
+// key the kind does not use is a mistake, not something to ignore); a Modbus kind's map passes
+// the poller's own validation.
 void CheckCellLink(const DaemonConfig& c) {
   const Origins& o = c.origins;
   const DaemonConfig d;
@@ -539,7 +658,9 @@ void CheckCellLink(const DaemonConfig& c) {
     if (differs) ThrowInvalid(o.Where(key), "is set but " + for_kind + " does not use it");
   };
   const bool cannelloni = kind == "cannelloni", socketcan = kind == "socketcan",
-             loopback = kind == "loopback";
+             loopback = kind == "loopback", replay = kind == "replay";
+  const bool tcp = kind == "modbus-tcp", rtu = kind == "modbus-rtu";
+  const bool can = cannelloni || socketcan || loopback || replay, modbus = tcp || rtu;
   if (cannelloni) {
     if (c.cell_link_remote_address.empty()) {
       ThrowInvalid(o.Where("cell_link.remote_address"),
@@ -559,10 +680,85 @@ void CheckCellLink(const DaemonConfig& c) {
     ThrowInvalid(o.Where("cell_link.channel"),
                  "is empty but cell_link.kind is \"socketcan\"; name the interface (\"can0\")");
   }
+  if (loopback && c.cell_link_channel.empty()) {
+    ThrowInvalid(o.Where("cell_link.channel"),
+                 "is empty but cell_link.kind is \"loopback\"; name the in-process bus");
+  }
   if (!socketcan && !loopback) {
     unused(c.cell_link_channel != d.cell_link_channel, "cell_link.channel");
   }
-  if (kind.empty()) unused(c.cell_link_base_id != d.cell_link_base_id, "cell_link.base_id");
+  if (!can) unused(c.cell_link_base_id != d.cell_link_base_id, "cell_link.base_id");
+  if (replay) {
+    if (c.cell_link_file.empty()) {
+      ThrowInvalid(o.Where("cell_link.file"),
+                   "is empty but cell_link.kind is \"replay\"; name the candump -L log to play");
+    }
+    std::error_code ec;
+    if (!fs::is_regular_file(c.cell_link_file, ec) || !std::ifstream(c.cell_link_file)) {
+      ThrowInvalid(o.Where("cell_link.file"), NamesUnreadable(c.cell_link_file));
+    }
+  } else {
+    unused(c.cell_link_file != d.cell_link_file, "cell_link.file");
+  }
+  if (!tcp) {
+    unused(c.cell_link_host != d.cell_link_host, "cell_link.host");
+    unused(c.cell_link_port != d.cell_link_port, "cell_link.port");
+  }
+  if (!rtu) {
+    unused(c.cell_link_device != d.cell_link_device, "cell_link.device");
+    unused(c.cell_link_baud != d.cell_link_baud, "cell_link.baud");
+    unused(c.cell_link_parity != d.cell_link_parity, "cell_link.parity");
+    unused(c.cell_link_data_bits != d.cell_link_data_bits, "cell_link.data_bits");
+    unused(c.cell_link_stop_bits != d.cell_link_stop_bits, "cell_link.stop_bits");
+    unused(c.cell_link_rs485 != d.cell_link_rs485, "cell_link.rs485");
+  }
+  if (modbus) {
+    ModbusPollerConfigOf(c);  // PollerConfig::Validate, naming the cell_link key
+    return;
+  }
+  unused(c.cell_link_unit_id != d.cell_link_unit_id, "cell_link.unit_id");
+  unused(c.cell_link_rate_hz != d.cell_link_rate_hz, "cell_link.rate_hz");
+  unused(c.cell_link_response_timeout_ms != d.cell_link_response_timeout_ms,
+         "cell_link.response_timeout_ms");
+  unused(c.cell_link_byte_timeout_ms != d.cell_link_byte_timeout_ms, "cell_link.byte_timeout_ms");
+  unused(c.cell_link_reconnect_min_ms != d.cell_link_reconnect_min_ms,
+         "cell_link.reconnect_min_ms");
+  unused(c.cell_link_reconnect_max_ms != d.cell_link_reconnect_max_ms,
+         "cell_link.reconnect_max_ms");
+  unused(c.cell_link_stale_periods != d.cell_link_stale_periods, "cell_link.stale_periods");
+  unused(c.cell_link_pose_frame != d.cell_link_pose_frame, "cell_link.pose_frame");
+  unused(c.cell_link_blocks != d.cell_link_blocks, "cell_link.blocks");
+}
+
+// [modbus_server], enabled: beyond loopback only when the operator said so (Modbus TCP has no
+// authentication, and the handshake validates and releases programs), and on a port of its own.
+void CheckModbusServer(const DaemonConfig& c) {
+  if (!c.modbus_server_enabled) return;
+  const Origins& o = c.origins;
+  const std::string port = std::to_string(c.modbus_server_port);
+  if (!IsLoopback(c.modbus_server_bind_address + ":" + port) && !c.allow_insecure_remote) {
+    ThrowInvalid(o.Where("modbus_server.bind_address"),
+                 internal::Quoted(c.modbus_server_bind_address) +
+                     " is beyond loopback; Modbus TCP has no authentication, so anyone who "
+                     "reaches the port could validate and release programs. To serve the PLC "
+                     "there anyway (an isolated cell network), set server.allow_insecure_remote "
+                     "= true or pass --allow-insecure-remote");
+  }
+  if (c.modbus_server_port == 0) return;
+  const ListenAddress m{ListenAddress::Kind::kTcp, c.modbus_server_bind_address, false,
+                        c.modbus_server_port, ""};
+  for (const auto& [key, text] :
+       {std::pair<const char*, const std::string&>{"server.listen", c.listen},
+        {"metrics.listen", c.metrics_listen}}) {
+    if (text.empty()) continue;
+    const ListenAddress a = ParseListenAddress(text, o.Where(key));
+    if (a.kind == ListenAddress::Kind::kTcp && a.port == m.port &&
+        (a.host == m.host || IsWildcard(a) || IsWildcard(m))) {
+      ThrowInvalid(o.Where("modbus_server.port"),
+                   port + " is the port of " + key + " (" + internal::Quoted(text) +
+                       "); the Modbus server needs a port of its own");
+    }
+  }
 }
 
 // Only the mount's transforms may differ from identity.
@@ -605,8 +801,6 @@ void CheckPemFile(const DaemonConfig& c, const std::string& key, const fs::path&
     ThrowInvalid(where, "names " + path.string() + ", which holds no PEM certificate");
   }
 }
-
-bool IsWildcard(const ListenAddress& a) { return a.host == "0.0.0.0" || a.host == "::"; }
 
 // TOML basic string with the escapes the spec requires.
 std::string TomlString(std::string_view s) {
@@ -713,6 +907,39 @@ DaemonConfig ParseConfig(std::string_view toml_text, const std::string& source_n
   r.Int(t, "cell_link", "remote_port", kPort, c.cell_link_remote_port);
   r.String(t, "cell_link", "channel", c.cell_link_channel);
   r.Int(t, "cell_link", "base_id", kBaseId, c.cell_link_base_id);
+  r.Path(t, "cell_link", "file", c.cell_link_file);
+  r.String(t, "cell_link", "host", c.cell_link_host);
+  r.Int(t, "cell_link", "port", kDriverInt, c.cell_link_port);
+  r.String(t, "cell_link", "device", c.cell_link_device);
+  r.Int(t, "cell_link", "baud", kDriverInt, c.cell_link_baud);
+  r.String(t, "cell_link", "parity", c.cell_link_parity);
+  r.Int(t, "cell_link", "data_bits", kDriverInt, c.cell_link_data_bits);
+  r.Int(t, "cell_link", "stop_bits", kDriverInt, c.cell_link_stop_bits);
+  r.Bool(t, "cell_link", "rs485", c.cell_link_rs485);
+  r.Int(t, "cell_link", "unit_id", kDriverInt, c.cell_link_unit_id);
+  r.Double(t, "cell_link", "rate_hz", c.cell_link_rate_hz);
+  r.Int(t, "cell_link", "response_timeout_ms", kDriverInt, c.cell_link_response_timeout_ms);
+  r.Int(t, "cell_link", "byte_timeout_ms", kDriverInt, c.cell_link_byte_timeout_ms);
+  r.Int(t, "cell_link", "reconnect_min_ms", kDriverInt, c.cell_link_reconnect_min_ms);
+  r.Int(t, "cell_link", "reconnect_max_ms", kDriverInt, c.cell_link_reconnect_max_ms);
+  r.Int(t, "cell_link", "stale_periods", kDriverInt, c.cell_link_stale_periods);
+  r.String(t, "cell_link", "pose_frame", c.cell_link_pose_frame);
+  if (t != nullptr && t->get("blocks") != nullptr) {
+    c.cell_link_blocks = r.Blocks(*t->get("blocks"), "cell_link.blocks");
+  }
+
+  t = r.Table(root, "modbus_server");
+  r.Bool(t, "modbus_server", "enabled", c.modbus_server_enabled);
+  r.String(t, "modbus_server", "bind_address", c.modbus_server_bind_address);
+  r.Int(t, "modbus_server", "port", kDriverInt, c.modbus_server_port);
+  r.Int(t, "modbus_server", "max_clients", kDriverInt, c.modbus_server_max_clients);
+  r.String(t, "modbus_server", "word_order", c.modbus_server_word_order);
+  r.Int(t, "modbus_server", "heartbeat_period_ms", kDriverInt, c.modbus_server_heartbeat_period_ms);
+  r.Int(t, "modbus_server", "plc_heartbeat_period_ms", kDriverInt,
+        c.modbus_server_plc_heartbeat_period_ms);
+  r.Int(t, "modbus_server", "plc_stale_periods", kDriverInt, c.modbus_server_plc_stale_periods);
+  r.Int(t, "modbus_server", "frame_timeout_ms", kDriverInt, c.modbus_server_frame_timeout_ms);
+  r.Int(t, "modbus_server", "idle_timeout_ms", kDriverInt, c.modbus_server_idle_timeout_ms);
 
   t = r.Table(root, "calibration");
   r.String(t, "calibration", "mount", c.calibration_mount);
@@ -741,6 +968,7 @@ DaemonConfig LoadConfig(const fs::path& file) {
 void Validate(const DaemonConfig& c) {
   CheckKeys(c);
   CheckCellLink(c);
+  CheckModbusServer(c);
   CheckCalibration(c);
   const Origins& o = c.origins;
 
@@ -847,12 +1075,22 @@ std::vector<std::string> Warnings(const DaemonConfig& c) {
                 " is plain text beyond loopback: tokens and programs cross the network "
                 "unencrypted (server.allow_insecure_remote)");
   }
-  if (loopback && c.allow_insecure_remote) {
+  const bool modbus_remote =
+      c.modbus_server_enabled &&
+      !IsLoopback(c.modbus_server_bind_address + ":" + std::to_string(c.modbus_server_port));
+  if (loopback && c.allow_insecure_remote && !modbus_remote) {
     w.push_back("server.allow_insecure_remote has no effect: " + c.listen + " is loopback");
   }
   if (!c.metrics_listen.empty() && !IsLoopback(c.metrics_listen)) {
     w.push_back("metrics.listen " + c.metrics_listen +
                 " is beyond loopback: /metrics is plain HTTP without authentication");
+  }
+  if (modbus_remote) {
+    w.push_back("modbus_server.bind_address " + c.modbus_server_bind_address +
+                " is beyond loopback: whoever reaches port " +
+                std::to_string(c.modbus_server_port) +
+                " can validate and release programs (Modbus TCP has no authentication; "
+                "server.allow_insecure_remote)");
   }
   const auto world_readable = [](const fs::path& p) {
     struct stat st {};
@@ -949,18 +1187,62 @@ std::string ToToml(const DaemonConfig& c, bool redact_tokens) {
   char hex[16];
   std::snprintf(hex, sizeof hex, "0x%llX", static_cast<unsigned long long>(c.cell_link_base_id));
   line("cell_link.base_id", hex);
+  // %.17g: the printed number reads back as the same double, and always as a TOML float.
+  const auto real = [](double v) {
+    char buf[32];
+    std::snprintf(buf, sizeof buf, "%.17g", v);
+    std::string s = buf;
+    if (s.find_first_of(".eEn") == std::string::npos) s += ".0";
+    return s;
+  };
+  line("cell_link.file", str(c.cell_link_file.string()));
+  line("cell_link.host", str(c.cell_link_host));
+  line("cell_link.port", num(c.cell_link_port));
+  line("cell_link.device", str(c.cell_link_device));
+  line("cell_link.baud", num(c.cell_link_baud));
+  line("cell_link.parity", str(c.cell_link_parity));
+  line("cell_link.data_bits", num(c.cell_link_data_bits));
+  line("cell_link.stop_bits", num(c.cell_link_stop_bits));
+  line("cell_link.rs485", flag(c.cell_link_rs485));
+  line("cell_link.unit_id", num(c.cell_link_unit_id));
+  line("cell_link.rate_hz", real(c.cell_link_rate_hz));
+  line("cell_link.response_timeout_ms", num(c.cell_link_response_timeout_ms));
+  line("cell_link.byte_timeout_ms", num(c.cell_link_byte_timeout_ms));
+  line("cell_link.reconnect_min_ms", num(c.cell_link_reconnect_min_ms));
+  line("cell_link.reconnect_max_ms", num(c.cell_link_reconnect_max_ms));
+  line("cell_link.stale_periods", num(c.cell_link_stale_periods));
+  line("cell_link.pose_frame", str(c.cell_link_pose_frame));
+  for (const ModbusBlock& b : c.cell_link_blocks) {
+    out << "\n[[cell_link.blocks]]\n"
+        << "start_address = " << b.start_address << "\n"
+        << "count = " << b.count << "\n"
+        << "function = " << str(b.function) << "\n";
+    for (const ModbusField& f : b.fields) {
+      out << "\n[[cell_link.blocks.fields]]\n"
+          << "name = " << str(f.name) << "\n"
+          << "offset = " << f.offset << "\n"
+          << "type = " << str(f.type) << "\n"
+          << "word_order = " << str(f.word_order) << "\n"
+          << "scale = " << real(f.scale) << "\n"
+          << "unit = " << str(f.unit) << "\n";
+    }
+  }
+  out << "\n[modbus_server]\n";
+  line("modbus_server.enabled", flag(c.modbus_server_enabled));
+  line("modbus_server.bind_address", str(c.modbus_server_bind_address));
+  line("modbus_server.port", num(c.modbus_server_port));
+  line("modbus_server.max_clients", num(c.modbus_server_max_clients));
+  line("modbus_server.word_order", str(c.modbus_server_word_order));
+  line("modbus_server.heartbeat_period_ms", num(c.modbus_server_heartbeat_period_ms));
+  line("modbus_server.plc_heartbeat_period_ms", num(c.modbus_server_plc_heartbeat_period_ms));
+  line("modbus_server.plc_stale_periods", num(c.modbus_server_plc_stale_periods));
+  line("modbus_server.frame_timeout_ms", num(c.modbus_server_frame_timeout_ms));
+  line("modbus_server.idle_timeout_ms", num(c.modbus_server_idle_timeout_ms));
   out << "\n[calibration]\n";
   line("calibration.mount", str(c.calibration_mount));
-  // %.17g: the printed number reads back as the same double.
-  const auto transform = [](const DaemonConfig::Transform& x) {
+  const auto transform = [&real](const DaemonConfig::Transform& x) {
     std::string s = "[";
-    for (size_t i = 0; i < x.size(); ++i) {
-      char buf[32];
-      std::snprintf(buf, sizeof buf, "%.17g", x[i]);
-      std::string v = buf;
-      if (v.find_first_of(".eEn") == std::string::npos) v += ".0";  // a TOML float
-      s += (i == 0 ? "" : ", ") + v;
-    }
+    for (size_t i = 0; i < x.size(); ++i) s += (i == 0 ? "" : ", ") + real(x[i]);
     return s + "]";
   };
   line("calibration.x_tw", transform(c.calibration_x_tw));

@@ -82,6 +82,8 @@ v1::JobSnapshot SnapshotOf(const store::JobRecord& r) {
   s.set_updated_unix_ms(r.updated_unix_ms);
   s.set_finished_unix_ms(r.finished_unix_ms);
   s.set_submitted_by(r.submitted_by);
+  s.set_plc_job_number(r.plc_number);
+  s.set_plc_program_number(r.plc_program);
   return s;
 }
 
@@ -327,11 +329,8 @@ std::vector<v1::CellInfo> JobManager::ListCells() {
   return out;
 }
 
-JobManager::Submitted JobManager::Submit(const v1::SubmitProgramRequest& request,
+JobManager::Resolved JobManager::Resolve(const v1::SubmitProgramRequest& request,
                                          const std::string& who) {
-  if (shutting_down_) {
-    throw Error(ErrorCode::kUnavailable, "", "surfgrindd is shutting down; submit again later");
-  }
   // Everything that can be checked without the model is checked now, so a malformed program is
   // INVALID_ARGUMENT with its field path rather than a failed job.
   if (request.idempotency_key().size() > 128) {
@@ -406,6 +405,17 @@ JobManager::Submitted JobManager::Submit(const v1::SubmitProgramRequest& request
   rec.state = store::JobState::kQueued;
   rec.submitted_by = who;
   rec.points_total = 0;
+  return {std::move(rec), program_bytes};
+}
+
+JobManager::Submitted JobManager::Submit(const v1::SubmitProgramRequest& request,
+                                         const std::string& who, uint32_t plc_program) {
+  if (shutting_down_) {
+    throw Error(ErrorCode::kUnavailable, "", "surfgrindd is shutting down; submit again later");
+  }
+  auto [rec, program_bytes] = Resolve(request, who);
+  rec.plc_program = plc_program;
+  const std::string workpiece_id = rec.workpiece_id;
 
   // The queue bound is checked before the job is stored: a refused submission leaves nothing.
   // The place is held while the job is written (an fsync), without holding the lock.
@@ -431,7 +441,7 @@ JobManager::Submitted JobManager::Submit(const v1::SubmitProgramRequest& request
   {
     std::lock_guard lock(mu_);
     --reserved_;
-    if (existing) return {stored.id, stored.program_sha256, true};
+    if (existing) return {stored.id, stored.program_sha256, true, stored.plc_number};
     auto live = std::make_shared<Live>();
     live->snapshot = SnapshotOf(stored);
     live_[stored.id] = live;
@@ -441,7 +451,97 @@ JobManager::Submitted JobManager::Submit(const v1::SubmitProgramRequest& request
   if (observer_.on_state) observer_.on_state(store::JobState{}, store::JobState::kQueued);
   spdlog::info("job {}: queued, program '{}' sha256 {} on workpiece {} by {}", stored.id,
                rec.program_name, rec.program_sha256.substr(0, 12), workpiece_id.substr(0, 12), who);
-  return {stored.id, stored.program_sha256, false};
+  return {stored.id, stored.program_sha256, false, stored.plc_number};
+}
+
+v1::PlcProgram JobManager::PlcProgramOf(const store::PlcProgramRecord& r) {
+  v1::PlcProgram p;
+  p.set_number(r.number);
+  p.set_program_name(r.program_name);
+  p.set_program_sha256(r.program_sha256);
+  p.set_workpiece_id(r.workpiece_id);
+  p.set_cell_name(r.cell_name);
+  p.set_cell_version(static_cast<uint32_t>(r.cell_version));
+  p.set_updated_unix_ms(r.updated_unix_ms);
+  p.set_updated_by(r.updated_by);
+  if (!r.request.empty() && !p.mutable_submit()->ParseFromString(r.request)) {
+    throw Error(ErrorCode::kInternal, "plcProgram",
+                "stored PLC program " + std::to_string(r.number) + " cannot be parsed");
+  }
+  return p;
+}
+
+v1::PlcProgram JobManager::PutPlcProgram(uint32_t number, const v1::SubmitProgramRequest& submit,
+                                         const std::string& who) {
+  if (number == 0) ThrowInvalid("number", "is 0; PLC program numbers are 1 to 4294967295");
+  if (!submit.idempotency_key().empty()) {
+    ThrowInvalid("submit.idempotencyKey",
+                 "must be empty: each Validate of a PLC program is a new job");
+  }
+  // Checked as SubmitProgram checks it, so the PLC's Validate cannot fail on the program's form.
+  Resolved resolved;
+  try {
+    resolved = Resolve(submit, who);
+  } catch (const Error& e) {
+    throw Error(e.code(), e.where().empty() ? "submit" : "submit." + e.where(), e.reason());
+  }
+  store::PlcProgramRecord r;
+  r.number = number;
+  r.program_name = resolved.job.program_name;
+  r.program_sha256 = resolved.job.program_sha256;
+  r.workpiece_id = resolved.job.workpiece_id;
+  // A stored cell is kept as named: version 0 means the latest at each Validate.
+  if (submit.cell_source_case() == v1::SubmitProgramRequest::kCellName) {
+    r.cell_name = submit.cell_name();
+    r.cell_version = static_cast<int32_t>(submit.cell_version());
+  }
+  v1::SubmitProgramRequest kept = submit;
+  if (submit.workpiece_source_case() == v1::SubmitProgramRequest::kWorkpiece) {
+    kept.set_workpiece_id(r.workpiece_id);  // stored by Resolve: keep the reference, not a copy
+  }
+  r.request = DeterministicBytes(kept);
+  r.updated_by = who;
+  r = store_.PutPlcProgram(r);
+  r.request.clear();
+  spdlog::info("PLC program {}: '{}' sha256 {} stored by {}", number, r.program_name,
+               r.program_sha256.substr(0, 12), who);
+  return PlcProgramOf(r);
+}
+
+v1::PlcProgram JobManager::GetPlcProgram(uint32_t number) {
+  const auto r = store_.GetPlcProgram(number);
+  if (!r) throw Error(ErrorCode::kNotFound, "number", "no PLC program " + std::to_string(number));
+  return PlcProgramOf(*r);
+}
+
+std::vector<v1::PlcProgram> JobManager::ListPlcPrograms() {
+  std::vector<v1::PlcProgram> out;
+  for (const store::PlcProgramRecord& r : store_.ListPlcPrograms()) out.push_back(PlcProgramOf(r));
+  return out;
+}
+
+bool JobManager::DeletePlcProgram(uint32_t number) {
+  const bool deleted = store_.DeletePlcProgram(number);
+  if (deleted) spdlog::info("PLC program {}: deleted", number);
+  return deleted;
+}
+
+JobManager::Submitted JobManager::SubmitPlcProgram(uint32_t number, const std::string& who) {
+  const auto r = store_.GetPlcProgram(number);
+  if (!r) throw Error(ErrorCode::kNotFound, "number", "no PLC program " + std::to_string(number));
+  v1::SubmitProgramRequest request;
+  if (!request.ParseFromString(r->request)) {
+    throw Error(ErrorCode::kInternal, "plcProgram",
+                "stored PLC program " + std::to_string(number) + " cannot be parsed");
+  }
+  return Submit(request, who, number);
+}
+
+std::string JobManager::JobIdOfPlcNumber(uint32_t number) {
+  auto id = number == 0 ? std::nullopt : store_.JobIdOfPlcNumber(number);
+  if (!id)
+    throw Error(ErrorCode::kNotFound, "jobNumber", "no job number " + std::to_string(number));
+  return *id;
 }
 
 std::shared_ptr<JobManager::Live> JobManager::LiveOf(const std::string& id) const {

@@ -78,11 +78,26 @@ class JobManager {
   struct Submitted {
     std::string job_id, program_sha256;
     bool existing = false;
+    uint32_t plc_number = 0;  // the job's number for PLCs
   };
   // Validates (INVALID_ARGUMENT with field paths), resolves the workpiece and cell, stores the
   // job durably and queues it. RESOURCE_EXHAUSTED when the queue is full, UNAVAILABLE when
-  // shutting down, NOT_FOUND for an unknown workpiece or cell.
-  Submitted Submit(const v1::SubmitProgramRequest& request, const std::string& who);
+  // shutting down, NOT_FOUND for an unknown workpiece or cell. `plc_program`: the stored PLC
+  // program it comes from (SubmitPlcProgram), 0 for none.
+  Submitted Submit(const v1::SubmitProgramRequest& request, const std::string& who,
+                   uint32_t plc_program = 0);
+
+  // Stored programs for the cell PLC (PlcProgramService). Put checks the submission as Submit
+  // does (errors name "submit.<field>") and stores it under `number` (replacing one there).
+  v1::PlcProgram PutPlcProgram(uint32_t number, const v1::SubmitProgramRequest& submit,
+                               const std::string& who);
+  v1::PlcProgram GetPlcProgram(uint32_t number);  // NOT_FOUND "number"
+  std::vector<v1::PlcProgram> ListPlcPrograms();  // without the submissions
+  bool DeletePlcProgram(uint32_t number);
+  // The PLC's Validate: submits stored program `number` as a new job (NOT_FOUND "number").
+  Submitted SubmitPlcProgram(uint32_t number, const std::string& who);
+  // The job a PLC names by number (NOT_FOUND "jobNumber").
+  std::string JobIdOfPlcNumber(uint32_t number);
 
   // Stores an uploaded workpiece (content-addressed). `step` and `mesh` may be empty.
   struct CreatedWorkpiece {
@@ -127,6 +142,13 @@ class JobManager {
 
  private:
   struct Live;
+  // Submit's checks and the job record they make, without storing the job.
+  struct Resolved {
+    store::JobRecord job;
+    std::string program_bytes;
+  };
+  Resolved Resolve(const v1::SubmitProgramRequest& request, const std::string& who);
+  static v1::PlcProgram PlcProgramOf(const store::PlcProgramRecord& r);
   void WorkerLoop();
   void Run(const std::string& id);
   std::shared_ptr<const CachedModel> Model(const std::string& workpiece_id);

@@ -2,7 +2,8 @@
 // flags), opens the store, serves the gRPC API and /metrics, and handles SIGTERM/SIGINT (a
 // graceful shutdown) and SIGHUP (reload what can be reloaded). Under systemd it reports
 // READY, RELOADING and STOPPING through sd_notify (Type=notify). With a [cell_link] it opens
-// the CAN bus the cell reports poses and forces on, and live mode follows released programs.
+// the bus the cell reports poses and forces on (CAN or Modbus, by kind; daemon/cell_link.h), and
+// live mode follows released programs.
 #include <signal.h>
 #include <spdlog/sinks/basic_file_sink.h>
 #include <spdlog/sinks/stdout_sinks.h>
@@ -10,17 +11,15 @@
 #include <systemd/sd-daemon.h>
 
 #include <CLI/CLI.hpp>
-#include <atomic>
 #include <fstream>
 #include <iostream>
 #include <sstream>
-#include <thread>
 
+#include "daemon/cell_link.h"
 #include "daemon/log_context.h"
 #include "daemon/server.h"
 #include "surfgrind/config/config.h"
-#include "surfgrind/drivers/can/can_link.h"
-#include "surfgrind/drivers/can/cannelloni_bus.h"
+#include "surfgrind/config/modbus.h"
 #include "surfgrind/metrics/server.h"
 #include "surfgrind/service/exit_codes.h"
 #include "surfgrind/sim/error.h"
@@ -82,6 +81,7 @@ daemon::ServerSettings SettingsOf(const config::DaemonConfig& c) {
   s.jobs.max_program_points = c.max_program_points;
   s.link.kind = c.release_link;
   s.link.directory = c.release_dir;
+  if (c.modbus_server_enabled) s.plc = config::ModbusServerConfigOf(c);  // validated: no throw
   return s;
 }
 
@@ -102,51 +102,6 @@ live::CellCalibration CalibrationOf(const config::DaemonConfig& c) {
   cal.X_TC = IsometryOf(c.calibration_x_tc);
   return cal;
 }
-
-drivers::can::CanLinkConfig CanLinkConfigOf(const config::DaemonConfig& c) {
-  drivers::can::CanLinkConfig l;
-  l.bus.kind = c.cell_link_kind;
-  l.bus.channel = c.cell_link_channel;
-  l.bus.local_address = c.cell_link_local_address;
-  l.bus.local_port = static_cast<std::uint16_t>(c.cell_link_local_port);
-  l.bus.remote_address = c.cell_link_remote_address;
-  l.bus.remote_port = static_cast<std::uint16_t>(c.cell_link_remote_port);
-  l.layout.base_id = static_cast<std::uint32_t>(c.cell_link_base_id);
-  return l;
-}
-
-// The cell link and the thread that reads its bus, from start to shutdown.
-class CellLinkRunner {
- public:
-  // Opens the bus, starts and arms the link, starts the reader. Throws BusError / LinkError.
-  explicit CellLinkRunner(const config::DaemonConfig& c)
-      : link_(drivers::can::MakeCanLink(CanLinkConfigOf(c))) {
-    link_->Start();
-    link_->Arm();
-    if (auto* udp = dynamic_cast<drivers::can::CannelloniBus*>(&link_->bus())) {
-      port_ = udp->local_port();
-    }
-    reader_ = std::thread([this] {
-      while (!stop_) link_->Poll(std::chrono::milliseconds(10));
-    });
-    spdlog::info("cell link: {} ({}), frames from base id 0x{:X}{}", link_->bus().name(),
-                 drivers::LinkStateName(link_->status().state), c.cell_link_base_id,
-                 port_ ? fmt::format(", listening on UDP port {}", port_) : std::string());
-  }
-  ~CellLinkRunner() {
-    stop_ = true;
-    if (reader_.joinable()) reader_.join();
-    link_->Stop();
-  }
-  drivers::can::CanLink& link() { return *link_; }
-  int port() const { return port_; }  // the bound UDP port (cannelloni), else 0
-
- private:
-  std::unique_ptr<drivers::can::CanLink> link_;
-  int port_ = 0;
-  std::atomic<bool> stop_{false};
-  std::thread reader_;
-};
 
 void SetupLogging(const config::DaemonConfig& c) {
   std::shared_ptr<spdlog::logger> logger;
@@ -203,24 +158,16 @@ int main(int argc, char** argv) {
   SetupLogging(cfg);
   for (const std::string& w : config::Warnings(cfg)) spdlog::warn("{}", w);
   metrics::Registry registry;
-  std::unique_ptr<CellLinkRunner> cell_link;  // outlives the daemon, which reads it
+  std::unique_ptr<daemon::CellLinkRunner> cell_link;  // outlives the daemon, which reads it
   std::unique_ptr<daemon::Daemon> d;
   std::unique_ptr<metrics::MetricsServer> metrics_server;
   try {
     daemon::ServerSettings settings = SettingsOf(cfg);
     if (!cfg.cell_link_kind.empty()) {
-      try {
-        cell_link = std::make_unique<CellLinkRunner>(cfg);
-      } catch (const drivers::can::BusError& e) {
-        // A config the bus refuses is the config's fault; a socket it cannot bind is not.
-        throw Error(e.code() == drivers::can::BusErrorCode::kInvalidConfig
-                        ? ErrorCode::kInvalidArgument
-                        : ErrorCode::kUnavailable,
-                    cfg.origins.Where("cell_link.kind"),
-                    std::string("cannot open the cell link: ") + e.what());
-      }
-      settings.poses = &cell_link->link();
-      settings.forces = &cell_link->link();
+      cell_link = daemon::CellLinkRunner::Open(cfg);  // throws Error naming cell_link.kind
+      settings.poses = cell_link->poses();
+      settings.forces = cell_link->forces();
+      settings.cell_link_health = [link = cell_link.get()] { return link->health(); };
     }
     settings.calibration = CalibrationOf(cfg);
     d = std::make_unique<daemon::Daemon>(std::move(settings), nullptr, &registry);
@@ -244,6 +191,7 @@ int main(int argc, char** argv) {
   std::cout << "surfgrindd: listening on port " << d->port();
   if (metrics_server) std::cout << ", metrics on port " << metrics_server->port();
   if (cell_link && cell_link->port() != 0) std::cout << ", cell link on port " << cell_link->port();
+  if (d->plc_port() != 0) std::cout << ", PLC Modbus on port " << d->plc_port();
   std::cout << std::endl;
   sd_notifyf(0, "READY=1\nSTATUS=serving on port %d\nMAINPID=%lu", d->port(),
              static_cast<unsigned long>(getpid()));

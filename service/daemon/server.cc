@@ -8,6 +8,7 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
+#include <map>
 #include <mutex>
 #include <optional>
 #include <set>
@@ -15,6 +16,7 @@
 
 #include "daemon/live_runner.h"
 #include "daemon/log_context.h"
+#include "daemon/plc_handshake.h"
 #include "surfgrind/service/grpc_code_name.h"
 #include "surfgrind/service/process.h"
 #include "surfgrind/service/report.h"
@@ -100,12 +102,20 @@ struct Daemon::Impl {
   metrics::Family<metrics::Counter>* models = nullptr;
   metrics::Family<metrics::Counter>* releases = nullptr;
   metrics::Family<metrics::Gauge>* link_state = nullptr;
+  metrics::Family<metrics::Gauge>* cell_link_state = nullptr;
+  metrics::Family<metrics::Counter>* cell_link_events = nullptr;
+  std::map<std::string, uint64_t> cell_link_events_seen;  // RefreshHealth's (the pump thread)
+  metrics::Family<metrics::Gauge>* plc_state = nullptr;
+  metrics::Gauge* plc_clients = nullptr;
+  metrics::Family<metrics::Counter>* plc_events = nullptr;
+  std::map<std::string, uint64_t> plc_events_seen;  // pump thread only
 
   // Watchers: the pump thread feeds every open WatchJob stream.
   std::mutex watchers_mu;  // guards both sets
   std::set<std::shared_ptr<StreamSlot<v1::JobSnapshot>>> watchers;
   std::set<std::shared_ptr<StreamSlot<v1::LiveState>>> cell_watchers;
   std::unique_ptr<LiveRunner> live;
+  std::unique_ptr<PlcHandshake> plc;  // the PLC's Modbus handshake, when configured
   std::thread pump;
   std::condition_variable pump_cv;
   bool pump_stop = false;  // guarded by watchers_mu
@@ -117,7 +127,9 @@ struct Daemon::Impl {
   class Queries;
   class Releases;
   class Live;
+  class PlcPrograms;
   std::unique_ptr<Live> live_service;
+  std::unique_ptr<PlcPrograms> plc_programs_service;
   std::unique_ptr<Workpieces> workpieces_service;
   std::unique_ptr<Cells> cells_service;
   std::unique_ptr<Jobs> jobs_service;
@@ -211,7 +223,39 @@ struct Daemon::Impl {
             .Set(ls.state == s ? 1 : 0);
       }
     }
+    if (settings.cell_link_health) RefreshCellLinkHealth(*health);
   }
+
+  // The cell link: serving while monitoring or armed (a fault, e.g. stale data, is not); its
+  // state one-hot, and its event counters advanced by what they grew since the last refresh.
+  void RefreshCellLinkHealth(grpc::HealthCheckServiceInterface& health) {
+    const CellLinkHealth h = settings.cell_link_health();
+    health.SetServingStatus("surfgrind.cell_link", h.state == drivers::LinkState::kMonitoring ||
+                                                       h.state == drivers::LinkState::kArmed);
+    if (cell_link_state) {
+      for (auto s : {drivers::LinkState::kUnconfigured, drivers::LinkState::kMonitoring,
+                     drivers::LinkState::kArmed, drivers::LinkState::kFault}) {
+        cell_link_state->WithLabels({h.kind, drivers::LinkStateName(s)}).Set(h.state == s ? 1 : 0);
+      }
+    }
+    if (cell_link_events) {
+      for (const auto& [event, value] : h.counters) {
+        metrics::Counter& counter = cell_link_events->WithLabels({h.kind, event});  // 0 at first
+        uint64_t& seen = cell_link_events_seen[event];
+        if (value > seen) counter.Inc(static_cast<double>(value - seen));
+        seen = std::max(seen, value);
+      }
+    }
+  }
+
+  // The release gate: the job SUCCEEDED with verdict PASS, `audit.program_sha256` is its
+  // program's hash, and the controller link is armed; then the program goes to the link. Every
+  // outcome is audited (`audit` has who, peer and what was asked) before this returns or throws
+  // (FAILED_PRECONDITION, NOT_FOUND) with the reason.
+  v1::ReleaseProgramResponse ReleaseJob(store::AuditRecord audit);
+
+  // The PLC handshake's state for health and /metrics (pump thread).
+  void RefreshPlcHealth();
 
   void PumpLoop();
   void SetupMetrics();
@@ -301,6 +345,117 @@ class StreamWriter : public grpc::ServerWriteReactor<Msg> {
   std::shared_ptr<StreamSlot<Msg>> slot_;
 };
 
+v1::ReleaseProgramResponse Daemon::Impl::ReleaseJob(store::AuditRecord audit) {
+  LogContext job_context(audit.job_id, audit.peer);
+  // Every refusal is audited before it is answered.
+  auto refuse = [&](ErrorCode code, const std::string& field, const std::string& why) {
+    audit.outcome = "refused";
+    audit.reason = why;
+    store->AppendAudit(audit);
+    if (releases) releases->WithLabels({"refused"}).Inc();
+    spdlog::warn("release refused: {}", why);
+    throw Error(code, field, why);
+  };
+  v1::JobSnapshot s;
+  try {
+    s = jobs->Snapshot(audit.job_id);
+  } catch (const Error& e) {
+    refuse(e.code(), "jobId", e.reason());
+  }
+  if (s.state() != v1::SUCCEEDED) {
+    refuse(ErrorCode::kFailedPrecondition, "jobId",
+           "job " + s.job_id() + " is " + v1::JobState_Name(s.state()) +
+               "; only a job that SUCCEEDED with verdict PASS can be released");
+  }
+  if (s.verdict() != v1::PASS) {
+    refuse(ErrorCode::kFailedPrecondition, "jobId",
+           "job " + s.job_id() + " has verdict " + v1::Verdict_Name(s.verdict()) +
+               "; only PASS can be released");
+  }
+  if (audit.program_sha256 != s.program_sha256()) {
+    refuse(ErrorCode::kFailedPrecondition, "programSha256",
+           "'" + audit.program_sha256 + "' is not the SHA-256 of job " + s.job_id() +
+               "'s program (" + s.program_sha256() + ")");
+  }
+  const drivers::LinkStatus ls = link->status();
+  if (ls.state != drivers::LinkState::kArmed) {
+    refuse(ErrorCode::kFailedPrecondition, "",
+           "the controller link '" + link->name() + "' is " + drivers::LinkStateName(ls.state) +
+               ", not armed" + (ls.detail.empty() ? std::string() : ": " + ls.detail));
+  }
+  // The program as the simulation read it: canonical quaternions, whatever the input form.
+  const v1::Program program = jobs->Program(audit.job_id);
+  const service::ProgramInputs in = service::ProgramFromProto(program);
+  drivers::ReleasedProgram rp;
+  rp.job_id = s.job_id();
+  rp.program_sha256 = s.program_sha256();
+  rp.name = in.name.empty() ? s.job_id() : in.name;
+  rp.released_by = audit.who;
+  rp.released_unix_ms = audit.at_unix_ms;
+  for (size_t k = 0; k < in.paths.size(); ++k) {
+    drivers::ProgramPath path;
+    path.name = in.path_names[k];
+    for (const sim::PathPoint& p : in.paths[k]) {
+      drivers::ProgramPoint q;
+      q.p_WC_mm = p.p_WC;
+      q.q_WC = p.q_WC;
+      q.feed_mm_s = p.feed_mm_s;
+      if (p.force_control) {
+        q.force_n = p.force_n;
+      } else {
+        q.infeed_mm = p.infeed_mm;
+      }
+      path.points.push_back(q);
+    }
+    rp.paths.push_back(std::move(path));
+  }
+  try {
+    link->Release(rp);
+  } catch (const drivers::LinkError& e) {
+    refuse(ErrorCode::kFailedPrecondition, "",
+           std::string("the controller link refused: ") + e.what());
+  }
+  audit.outcome = "released";
+  v1::ReleaseProgramResponse resp;
+  resp.set_audit_seq(store->AppendAudit(audit));
+  resp.set_link(link->name());
+  resp.set_released_unix_ms(audit.at_unix_ms);
+  if (releases) releases->WithLabels({"released"}).Inc();
+  spdlog::info("released program {} to '{}' by {}", s.program_sha256().substr(0, 12), link->name(),
+               audit.who);
+  return resp;
+}
+
+void Daemon::Impl::RefreshPlcHealth() {
+  if (!plc || !server) return;
+  const drivers::modbus::HandshakeStatus ps = plc->status();
+  if (auto* health = server->GetHealthCheckService()) {
+    // Serving while it answers; monitoring (PLC heartbeat stale) is serving, not armed.
+    health->SetServingStatus("surfgrind.plc", ps.state == drivers::LinkState::kMonitoring ||
+                                                  ps.state == drivers::LinkState::kArmed);
+  }
+  if (plc_state) {
+    for (auto st : {drivers::LinkState::kUnconfigured, drivers::LinkState::kMonitoring,
+                    drivers::LinkState::kArmed, drivers::LinkState::kFault}) {
+      plc_state->WithLabels({drivers::LinkStateName(st)}).Set(ps.state == st ? 1 : 0);
+    }
+  }
+  if (plc_clients) plc_clients->Set(ps.clients);
+  if (plc_events) {
+    const std::pair<const char*, uint64_t> now[] = {{"requests", ps.requests},
+                                                    {"exceptions", ps.exceptions},
+                                                    {"read_only_rejects", ps.read_only_rejects},
+                                                    {"clients_accepted", ps.clients_accepted},
+                                                    {"clients_dropped", ps.clients_dropped},
+                                                    {"commands", ps.commands}};
+    for (const auto& [event, value] : now) {
+      uint64_t& seen = plc_events_seen[event];
+      if (value > seen) plc_events->WithLabels({event}).Inc(static_cast<double>(value - seen));
+      seen = std::max(seen, value);
+    }
+  }
+}
+
 void Daemon::Impl::PumpLoop() {
   auto last_health = Clock::now() - std::chrono::seconds(10);
   auto last_prune = Clock::now() - std::chrono::minutes(10);  // once at start, then each minute
@@ -327,6 +482,7 @@ void Daemon::Impl::PumpLoop() {
     if (now - last_health > std::chrono::seconds(1)) {
       last_health = now;
       RefreshHealth();
+      RefreshPlcHealth();
       if (queue_depth) queue_depth->Set(static_cast<double>(jobs->queue_depth()));
       if (running) running->Set(jobs->running());
     }
@@ -816,82 +972,7 @@ class Daemon::Impl::Releases : public v1::ReleaseService::CallbackService {
         throw;
       }
       audit.who = c.name;
-      // Every refusal is audited before it is answered.
-      auto refuse = [&](ErrorCode code, const std::string& field, const std::string& why) {
-        audit.outcome = "refused";
-        audit.reason = why;
-        d_.store->AppendAudit(audit);
-        if (d_.releases) d_.releases->WithLabels({"refused"}).Inc();
-        spdlog::warn("release refused: {}", why);
-        throw Error(code, field, why);
-      };
-      v1::JobSnapshot s;
-      try {
-        s = d_.jobs->Snapshot(req->job_id());
-      } catch (const Error& e) {
-        refuse(e.code(), "jobId", e.reason());
-      }
-      if (s.state() != v1::SUCCEEDED) {
-        refuse(ErrorCode::kFailedPrecondition, "jobId",
-               "job " + s.job_id() + " is " + v1::JobState_Name(s.state()) +
-                   "; only a job that SUCCEEDED with verdict PASS can be released");
-      }
-      if (s.verdict() != v1::PASS) {
-        refuse(ErrorCode::kFailedPrecondition, "jobId",
-               "job " + s.job_id() + " has verdict " + v1::Verdict_Name(s.verdict()) +
-                   "; only PASS can be released");
-      }
-      if (req->program_sha256() != s.program_sha256()) {
-        refuse(ErrorCode::kFailedPrecondition, "programSha256",
-               "'" + req->program_sha256() + "' is not the SHA-256 of job " + s.job_id() +
-                   "'s program (" + s.program_sha256() + ")");
-      }
-      const drivers::LinkStatus ls = d_.link->status();
-      if (ls.state != drivers::LinkState::kArmed) {
-        refuse(ErrorCode::kFailedPrecondition, "",
-               "the controller link '" + d_.link->name() + "' is " +
-                   drivers::LinkStateName(ls.state) + ", not armed" +
-                   (ls.detail.empty() ? std::string() : ": " + ls.detail));
-      }
-      // The program as the simulation read it: canonical quaternions, whatever the input form.
-      const v1::Program program = d_.jobs->Program(req->job_id());
-      const service::ProgramInputs in = service::ProgramFromProto(program);
-      drivers::ReleasedProgram rp;
-      rp.job_id = s.job_id();
-      rp.program_sha256 = s.program_sha256();
-      rp.name = in.name.empty() ? s.job_id() : in.name;
-      rp.released_by = c.name;
-      rp.released_unix_ms = audit.at_unix_ms;
-      for (size_t k = 0; k < in.paths.size(); ++k) {
-        drivers::ProgramPath path;
-        path.name = in.path_names[k];
-        for (const sim::PathPoint& p : in.paths[k]) {
-          drivers::ProgramPoint q;
-          q.p_WC_mm = p.p_WC;
-          q.q_WC = p.q_WC;
-          q.feed_mm_s = p.feed_mm_s;
-          if (p.force_control) {
-            q.force_n = p.force_n;
-          } else {
-            q.infeed_mm = p.infeed_mm;
-          }
-          path.points.push_back(q);
-        }
-        rp.paths.push_back(std::move(path));
-      }
-      try {
-        d_.link->Release(rp);
-      } catch (const drivers::LinkError& e) {
-        refuse(ErrorCode::kFailedPrecondition, "",
-               std::string("the controller link refused: ") + e.what());
-      }
-      audit.outcome = "released";
-      resp->set_audit_seq(d_.store->AppendAudit(audit));
-      resp->set_link(d_.link->name());
-      resp->set_released_unix_ms(audit.at_unix_ms);
-      if (d_.releases) d_.releases->WithLabels({"released"}).Inc();
-      spdlog::info("released program {} to '{}' by {}", s.program_sha256().substr(0, 12),
-                   d_.link->name(), c.name);
+      *resp = d_.ReleaseJob(audit);
     });
   }
 
@@ -922,6 +1003,70 @@ class Daemon::Impl::Releases : public v1::ReleaseService::CallbackService {
       resp->set_link(d_.link->name());
       resp->set_state(drivers::LinkStateName(ls.state));
       resp->set_detail(ls.detail);
+      if (d_.settings.cell_link_health) {
+        const CellLinkHealth h = d_.settings.cell_link_health();
+        v1::LinkStatus* cell = resp->mutable_cell_link();
+        cell->set_link(h.kind);
+        cell->set_state(drivers::LinkStateName(h.state));
+        cell->set_detail(h.detail);
+        for (const auto& [event, value] : h.counters) (*cell->mutable_counters())[event] = value;
+      }
+      if (d_.plc) {
+        const drivers::modbus::HandshakeStatus ps = d_.plc->status();
+        v1::LinkStatus* plc = resp->mutable_plc();
+        plc->set_link("modbus-server");
+        plc->set_state(drivers::LinkStateName(ps.state));
+        plc->set_detail(ps.detail);
+        auto& counters = *plc->mutable_counters();
+        counters["clients"] = static_cast<uint64_t>(ps.clients);
+        counters["requests"] = ps.requests;
+        counters["exceptions"] = ps.exceptions;
+        counters["read_only_rejects"] = ps.read_only_rejects;
+        counters["clients_accepted"] = ps.clients_accepted;
+        counters["clients_dropped"] = ps.clients_dropped;
+        counters["commands"] = ps.commands;
+        counters["port"] = static_cast<uint64_t>(ps.port);
+      }
+    });
+  }
+
+ private:
+  Daemon::Impl& d_;
+};
+
+// ---------------------------------------------------------------------------------------------
+
+class Daemon::Impl::PlcPrograms : public v1::PlcProgramService::CallbackService {
+ public:
+  explicit PlcPrograms(Daemon::Impl& d) : d_(d) {}
+
+  grpc::ServerUnaryReactor* PutPlcProgram(grpc::CallbackServerContext* ctx,
+                                          const v1::PutPlcProgramRequest* req,
+                                          v1::PlcProgram* resp) override {
+    return d_.Unary(ctx, "PutPlcProgram", Role::kOperator, [&](const Caller& c) {
+      if (!req->has_submit()) ThrowInvalid("submit", "is required");
+      *resp = d_.jobs->PutPlcProgram(req->number(), req->submit(), c.name);
+    });
+  }
+  grpc::ServerUnaryReactor* GetPlcProgram(grpc::CallbackServerContext* ctx,
+                                          const v1::GetPlcProgramRequest* req,
+                                          v1::PlcProgram* resp) override {
+    return d_.Unary(ctx, "GetPlcProgram", Role::kViewer,
+                    [&](const Caller&) { *resp = d_.jobs->GetPlcProgram(req->number()); });
+  }
+  grpc::ServerUnaryReactor* ListPlcPrograms(grpc::CallbackServerContext* ctx,
+                                            const v1::ListPlcProgramsRequest*,
+                                            v1::ListPlcProgramsResponse* resp) override {
+    return d_.Unary(ctx, "ListPlcPrograms", Role::kViewer, [&](const Caller&) {
+      for (v1::PlcProgram& p : d_.jobs->ListPlcPrograms()) *resp->add_programs() = std::move(p);
+    });
+  }
+  grpc::ServerUnaryReactor* DeletePlcProgram(grpc::CallbackServerContext* ctx,
+                                             const v1::DeletePlcProgramRequest* req,
+                                             v1::DeletePlcProgramResponse* resp) override {
+    return d_.Unary(ctx, "DeletePlcProgram", Role::kOperator, [&](const Caller& c) {
+      resp->set_deleted(d_.jobs->DeletePlcProgram(req->number()));
+      if (resp->deleted()) spdlog::info("PLC program {} deleted by {}", req->number(), c.name);
     });
   }
 
@@ -1007,6 +1152,26 @@ void Daemon::Impl::SetupMetrics() {
   link_state = &r.AddGauge("surfgrind_link_state",
                            "The controller link's lifecycle state (1 for the current one).",
                            {"link", "state"});
+  cell_link_state = &r.AddGauge("surfgrind_cell_link_state",
+                                "The cell link's lifecycle state (1 for the current one), by its "
+                                "kind: monitoring or armed while poses and forces are fresh.",
+                                {"link", "state"});
+  cell_link_events = &r.AddCounter(
+      "surfgrind_cell_link_events_total",
+      "Cell link events since start: CAN frames and the bad ones (counter, checksum, error "
+      "frames, bus-off, ...), or Modbus polls, poll errors, missed cycles and reconnects.",
+      {"link", "event"});
+  plc_state = &r.AddGauge("surfgrind_plc_state",
+                          "The PLC handshake server's state (1 for the current one): armed while "
+                          "the PLC heartbeat is fresh.",
+                          {"state"});
+  plc_clients =
+      &r.AddGauge("surfgrind_plc_clients", "Modbus clients connected to the PLC handshake server.")
+           .WithLabels({});
+  plc_events = &r.AddCounter("surfgrind_plc_events_total",
+                             "PLC handshake server events: requests, exceptions, read-only "
+                             "rejects, clients accepted and dropped, commands.",
+                             {"event"});
 }
 
 Daemon::Daemon(ServerSettings settings, std::unique_ptr<drivers::ControllerLink> link,
@@ -1073,9 +1238,23 @@ void Daemon::Start() {
   d.jobs_service = std::make_unique<Impl::Jobs>(d);
   d.queries_service = std::make_unique<Impl::Queries>(d);
   d.releases_service = std::make_unique<Impl::Releases>(d);
+  // Live mode shows the cell link's own state (a heartbeat that says fault), not only whether
+  // samples are fresh.
+  LiveRunner::LinkStatusFn cell_link;
+  if (d.settings.cell_link_health) {
+    cell_link = [health = d.settings.cell_link_health] {
+      const CellLinkHealth c = health();
+      drivers::LinkStatus s;
+      s.state = c.state;
+      s.detail = c.detail;
+      return s;
+    };
+  }
   d.live = std::make_unique<LiveRunner>(*d.jobs, *d.store, d.settings.poses, d.settings.forces,
-                                        d.settings.calibration, d.settings.live_bands);
+                                        d.settings.calibration, d.settings.live_bands,
+                                        std::move(cell_link));
   d.live_service = std::make_unique<Impl::Live>(d);
+  d.plc_programs_service = std::make_unique<Impl::PlcPrograms>(d);
 
   grpc::EnableDefaultHealthCheckService(true);
   if (d.settings.reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
@@ -1105,6 +1284,7 @@ void Daemon::Start() {
   builder.RegisterService(d.queries_service.get());
   builder.RegisterService(d.releases_service.get());
   builder.RegisterService(d.live_service.get());
+  builder.RegisterService(d.plc_programs_service.get());
   d.server = builder.BuildAndStart();
   if (!d.server || d.port == 0) {
     throw Error(
@@ -1116,10 +1296,80 @@ void Daemon::Start() {
   for (const char* name :
        {"", "surfgrind.v1.WorkpieceService", "surfgrind.v1.CellService", "surfgrind.v1.JobService",
         "surfgrind.v1.ErrorQueryService", "surfgrind.v1.ReleaseService", "surfgrind.v1.LiveService",
-        "surfgrind.store", "surfgrind.workers"}) {
+        "surfgrind.v1.PlcProgramService", "surfgrind.store", "surfgrind.workers"}) {
     health->SetServingStatus(name, true);
   }
   d.RefreshHealth();
+  if (d.settings.plc) {
+    PlcHooks hooks;
+    hooks.release = [&d](const std::string& job_id, const std::string& who,
+                         const std::string& peer) {
+      store::AuditRecord audit;
+      audit.at_unix_ms = NowUnixMs();
+      audit.who = who;
+      audit.peer = peer;
+      audit.action = "release";
+      audit.job_id = job_id;
+      // The PLC names the job it validated by number; the hash is that job's own.
+      try {
+        audit.program_sha256 = d.jobs->Snapshot(job_id).program_sha256();
+      } catch (const Error&) {
+        // ReleaseJob audits and reports the unknown job.
+      }
+      d.ReleaseJob(audit);
+    };
+    hooks.audit_refusal = [&d](const std::string& job_id, const std::string& who,
+                               const std::string& peer, const std::string& reason) {
+      store::AuditRecord audit;
+      audit.at_unix_ms = NowUnixMs();
+      audit.who = who;
+      audit.peer = peer;
+      audit.action = "release";
+      audit.job_id = job_id;
+      if (!job_id.empty()) {
+        try {
+          audit.program_sha256 = d.jobs->Snapshot(job_id).program_sha256();
+        } catch (const Error&) {
+        }
+      }
+      audit.outcome = "refused";
+      audit.reason = reason;
+      d.store->AppendAudit(audit);
+      if (d.releases) d.releases->WithLabels({"refused"}).Inc();
+      spdlog::warn("release refused: {}", reason);
+    };
+    hooks.reset_fault = [&d]() -> std::string {
+      d.link->ResetFault();
+      try {
+        d.link->Arm();  // as at start: the daemon's links are armed while they can be
+      } catch (const drivers::LinkError&) {
+      }
+      const drivers::LinkStatus ls = d.link->status();
+      if (ls.state == drivers::LinkState::kFault) return "controller link: " + ls.detail;
+      return {};
+    };
+    hooks.cell_flags = [&d] {
+      drivers::modbus::CellFlags f;
+      f.fault = d.link->status().state == drivers::LinkState::kFault;
+      if (d.settings.cell_link_health) {
+        const CellLinkHealth h = d.settings.cell_link_health();
+        const bool ok =
+            h.state == drivers::LinkState::kMonitoring || h.state == drivers::LinkState::kArmed;
+        f.can_ok = ok && h.kind != "modbus-tcp" && h.kind != "modbus-rtu";
+        f.robot_link_ok = ok;
+      }
+      return f;
+    };
+    hooks.poses = d.settings.poses;
+    hooks.forces = d.settings.forces;
+    d.plc = std::make_unique<PlcHandshake>(*d.jobs, *d.settings.plc, std::move(hooks));
+    try {
+      d.plc->Start();
+    } catch (const std::exception& e) {
+      throw Error(ErrorCode::kUnavailable, "modbus_server",
+                  std::string("cannot start the PLC handshake server: ") + e.what());
+    }
+  }
   d.pump = std::thread([&d] { d.PumpLoop(); });
   {
     std::lock_guard lock(d.tokens_mu);
@@ -1133,6 +1383,7 @@ void Daemon::Start() {
 }
 
 int Daemon::port() const { return impl_->port; }
+int Daemon::plc_port() const { return impl_->plc ? impl_->plc->port() : 0; }
 
 void Daemon::Shutdown() {
   Impl& d = *impl_;
@@ -1144,7 +1395,15 @@ void Daemon::Shutdown() {
   if (d.server) {
     if (auto* health = d.server->GetHealthCheckService()) health->Shutdown();  // NOT_SERVING
   }
-  if (d.live) d.live->Stop();      // the as-ground record so far is stored
+  if (d.plc) d.plc->Stop();        // no PLC command starts from here on
+  if (d.live) {
+    try {
+      d.live->Stop();  // the as-ground record so far is stored
+    } catch (const std::exception& e) {
+      // The last checkpoint stays; shutting down must go on.
+      spdlog::error("live mode: the final as-ground record was not written: {}", e.what());
+    }
+  }
   if (d.jobs) d.jobs->Shutdown();  // running jobs stop at a boundary and are re-queued
   // Let the pump finish the watch streams (UNAVAILABLE), then stop the server.
   if (d.pump.joinable()) {

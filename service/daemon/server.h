@@ -4,14 +4,19 @@
 // process on 127.0.0.1 port 0.
 #pragma once
 
+#include <cstdint>
 #include <filesystem>
+#include <functional>
 #include <memory>
+#include <optional>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "daemon/job_manager.h"
 #include "live/live_simulation.h"
 #include "surfgrind/drivers/controller_link.h"
+#include "surfgrind/drivers/modbus/handshake_server.h"
 #include "surfgrind/drivers/sources.h"
 #include "surfgrind/metrics/registry.h"
 #include "surfgrind/store/store.h"
@@ -24,6 +29,18 @@ struct Token {
   std::string name;
   std::string token;
   Role role = Role::kViewer;
+};
+
+// The cell link's state (the bus the cell reports poses and forces on), for health, /metrics
+// and GetLinkStatus. Whoever owns the link provides it (main.cc's cell link runner).
+struct CellLinkHealth {
+  std::string kind;  // its config name: "cannelloni", "socketcan", "modbus-tcp", ...
+  drivers::LinkState state = drivers::LinkState::kUnconfigured;
+  std::string detail;  // why it is not monitoring or armed; empty otherwise
+  // Event counts since the link started, each only growing, by event name ("frames",
+  // "bad_counter", "bad_checksum", "polls", "poll_errors", "missed_cycles", "reconnects", ...):
+  // /metrics shows them as surfgrind_cell_link_events_total{link, event}.
+  std::vector<std::pair<std::string, std::uint64_t>> counters;
 };
 
 struct ServerSettings {
@@ -46,6 +63,11 @@ struct ServerSettings {
   drivers::ForceSource* forces = nullptr;
   live::CellCalibration calibration;
   live::LiveBands live_bands;
+  // The cell link's state for health and /metrics; null: no cell link.
+  std::function<CellLinkHealth()> cell_link_health;
+  // The Modbus TCP handshake server for the cell PLC ([modbus_server]; docs/PROTOCOLS.md,
+  // "# Modbus"); unset: none.
+  std::optional<drivers::modbus::HandshakeServerConfig> plc;
 };
 
 class Daemon {
@@ -59,6 +81,7 @@ class Daemon {
   // surfgrind::Error (naming the store folder or the listen address) when it cannot.
   void Start();
   int port() const;  // the bound port
+  int plc_port() const;  // the PLC handshake server's port; 0 without one
   // Health NOT_SERVING, submissions refused (UNAVAILABLE), running jobs stopped at a contact
   // point and re-queued, watch streams finished, then the server stops (forcing what is left
   // after the grace). Idempotent; safe from any thread but a gRPC callback.

@@ -41,3 +41,17 @@ add_test(NAME live_faults_end_to_end
                  --daemon $<TARGET_FILE:surfgrindd> --rig $<TARGET_FILE:surfgrind-rig>
                  --source ${PROJECT_SOURCE_DIR})
 set_tests_properties(live_faults_end_to_end PROPERTIES TIMEOUT 300)
+
+# The Modbus cell link: surfgrindd polling a robot controller played by Debian's pymodbus; its
+# state over GetLinkStatus, grpc health and /metrics, stale when the controller goes, reconnected
+# when it comes back.
+add_test(NAME daemon_modbus_link
+         COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/daemon_modbus_link_test.py
+                 --daemon $<TARGET_FILE:surfgrindd> --source ${PROJECT_SOURCE_DIR})
+set_tests_properties(daemon_modbus_link PROPERTIES TIMEOUT 300)
+
+# The cell PLC's validate-and-release handshake over Modbus TCP, with pymodbus as the PLC.
+add_test(NAME plc_handshake_end_to_end
+         COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/plc_handshake_test.py
+                 --daemon $<TARGET_FILE:surfgrindd> --source ${PROJECT_SOURCE_DIR})
+set_tests_properties(plc_handshake_end_to_end PROPERTIES TIMEOUT 300)

@@ -528,6 +528,34 @@ class CellsAndWorkpieces(unittest.TestCase):
         missing = run_cli("cells", "get", "no-such-cell")
         self.assertEqual(missing.returncode, EXIT["not_found"], missing.stderr)
 
+    def test_plc_programs_are_stored_listed_shown_and_deleted(self):
+        put = run_cli("plc", "put", "41", example("plate_pass.json"), "--json")
+        self.assertEqual(put.returncode, 0, put.stderr)
+        stored = json_lines(put.stdout)[0]
+        self.assertEqual(stored["number"], 41)
+        self.assertEqual(len(stored["programSha256"]), 64)
+        listed = run_cli("plc", "list")
+        self.assertEqual(listed.returncode, 0, listed.stderr)
+        self.assertTrue(any(line.split()[0] == "41" for line in listed.stdout.splitlines()[1:]),
+                        "expected program 41 in the listing:\n" + listed.stdout)
+        got = run_cli("plc", "get", "41")
+        self.assertEqual(got.returncode, 0, got.stderr)
+        expected = load_example("plate_pass.json")
+        submit = json.loads(got.stdout)["submit"]
+        self.assertEqual(len(submit["program"]["paths"][0]["points"]),
+                         len(expected["program"]["paths"][0]["points"]))
+        bad = load_example("plate_pass.json")
+        bad["program"]["paths"][0]["points"][0]["feedMmPerS"] = -5
+        refused = run_cli("plc", "put", "42", write_job(bad, "bad_plc.json"))
+        self.assertEqual(refused.returncode, EXIT["invalid"], refused.stderr)
+        self.assertIn("submit.program.paths[0].points[0]", refused.stderr)
+        self.assertEqual(run_cli("plc", "put", "0", example("plate_pass.json")).returncode,
+                         EXIT["usage"])
+        deleted = run_cli("plc", "delete", "41")
+        self.assertEqual(deleted.returncode, 0, deleted.stderr)
+        self.assertIn("deleted", deleted.stdout)
+        self.assertEqual(run_cli("plc", "get", "41").returncode, EXIT["not_found"])
+
     def test_fixtures_naming_files_cannot_be_sent(self):
         job = load_example("plate_pass.json")
         job["cell"]["fixtures"] = [{"name": "clamp", "meshFile": "clamp.stl"}]

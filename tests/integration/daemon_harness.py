@@ -97,6 +97,7 @@ def bearer(token):
 # The daemon as a child process.
 
 _PORT_LINE = re.compile(r"surfgrindd: listening on port (\d+)(?:, metrics on port (\d+))?")
+_PLC_PORT = re.compile(r"PLC Modbus on port (\d+)")
 
 
 class Daemon:
@@ -113,6 +114,8 @@ class Daemon:
         self.proc = None
         self.port = None
         self.metrics_port = None
+        self.plc_port = None  # the PLC handshake server's, when [modbus_server] is enabled
+        self.port_line = None
         self.channel = None
 
     def start(self, timeout_s=60):
@@ -154,6 +157,9 @@ class Daemon:
         m = _PORT_LINE.search(line_box[0])
         self.port = int(m.group(1))
         self.metrics_port = int(m.group(2)) if m.group(2) else None
+        self.port_line = line_box[0]
+        plc = _PLC_PORT.search(line_box[0])
+        self.plc_port = int(plc.group(1)) if plc else None
         self.channel = grpc.insecure_channel("127.0.0.1:%d" % self.port)
         grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         return self
@@ -166,6 +172,7 @@ class Daemon:
             "jobs": PB.grpc.JobServiceStub(ch),
             "errors": PB.grpc.ErrorQueryServiceStub(ch),
             "release": PB.grpc.ReleaseServiceStub(ch),
+            "plc": PB.grpc.PlcProgramServiceStub(ch),
         }
 
     def metrics_text(self):

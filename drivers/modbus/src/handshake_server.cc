@@ -658,10 +658,16 @@ CommandResult HandshakeServer::Impl::Execute(const PendingCommand& cmd) {
           stale = PlcStaleLocked(now);
         }
         if (stale) {
-          return {CommandError::kPlcHeartbeatStale,
-                  "release of job " + std::to_string(cmd.job_id) +
-                      " refused: the PLC heartbeat (register 100) is stale",
-                  {}};
+          CommandResult refused{CommandError::kPlcHeartbeatStale,
+                                "release of job " + std::to_string(cmd.job_id) +
+                                    " refused: the PLC heartbeat (register 100) is stale",
+                                {}};
+          try {
+            handler_.ReleaseRefused(cmd.job_id, refused.detail);
+          } catch (...) {
+            // The refusal stands whatever the handler's bookkeeping did.
+          }
+          return refused;
         }
         return handler_.Release(cmd.job_id);
       }

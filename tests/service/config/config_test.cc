@@ -14,6 +14,7 @@
 #include <thread>
 
 #include "surfgrind/config/config.h"
+#include "surfgrind/config/modbus.h"
 #include "surfgrind/sim/error.h"
 
 namespace surfgrind::config {
@@ -111,6 +112,34 @@ const std::vector<std::pair<std::string, bool>> kDocumentedKeys = {
     {"cell_link.remote_port", false},
     {"cell_link.channel", false},
     {"cell_link.base_id", false},
+    {"cell_link.file", false},
+    {"cell_link.host", false},
+    {"cell_link.port", false},
+    {"cell_link.device", false},
+    {"cell_link.baud", false},
+    {"cell_link.parity", false},
+    {"cell_link.data_bits", false},
+    {"cell_link.stop_bits", false},
+    {"cell_link.rs485", false},
+    {"cell_link.unit_id", false},
+    {"cell_link.rate_hz", false},
+    {"cell_link.response_timeout_ms", false},
+    {"cell_link.byte_timeout_ms", false},
+    {"cell_link.reconnect_min_ms", false},
+    {"cell_link.reconnect_max_ms", false},
+    {"cell_link.stale_periods", false},
+    {"cell_link.pose_frame", false},
+    {"cell_link.blocks", false},
+    {"modbus_server.enabled", false},
+    {"modbus_server.bind_address", false},
+    {"modbus_server.port", false},
+    {"modbus_server.max_clients", false},
+    {"modbus_server.word_order", false},
+    {"modbus_server.heartbeat_period_ms", false},
+    {"modbus_server.plc_heartbeat_period_ms", false},
+    {"modbus_server.plc_stale_periods", false},
+    {"modbus_server.frame_timeout_ms", false},
+    {"modbus_server.idle_timeout_ms", false},
     {"calibration.mount", false},
     {"calibration.x_tw", false},
     {"calibration.x_bc", false},
@@ -165,6 +194,91 @@ DaemonConfig EveryKeySet() {
   c.cell_link_base_id = 0x7F8;
   c.calibration_x_tw = {0.1, -2.5, 300.25, 0.7071067811865476, 0.0, 0.7071067811865476, 0.0};
   c.calibration_x_bc = {1200, 0, 450, 0, 1, 0, 0};
+  // The PLC's handshake server on every interface (allowed by allow_insecure_remote).
+  c.modbus_server_enabled = true;
+  c.modbus_server_bind_address = "0.0.0.0";
+  c.modbus_server_port = 1502;
+  c.modbus_server_max_clients = 3;
+  c.modbus_server_word_order = "CDAB";
+  c.modbus_server_heartbeat_period_ms = 50;
+  c.modbus_server_plc_heartbeat_period_ms = 200;
+  c.modbus_server_plc_stale_periods = 7;
+  c.modbus_server_frame_timeout_ms = 250;
+  c.modbus_server_idle_timeout_ms = 0;
+  return c;
+}
+
+// EveryKeySet with its cannelloni keys back at their defaults, for another kind of link.
+DaemonConfig WithoutCannelloni(DaemonConfig c) {
+  const DaemonConfig d;
+  c.cell_link_local_address = d.cell_link_local_address;
+  c.cell_link_local_port = d.cell_link_local_port;
+  c.cell_link_remote_address = d.cell_link_remote_address;
+  c.cell_link_remote_port = d.cell_link_remote_port;
+  c.cell_link_base_id = d.cell_link_base_id;
+  return c;
+}
+
+// A register map with a pose (float32, the two word orders of x and qz differ from the rest) in
+// holding registers and a force in input registers (int32 in hundredths of a N, word swapped),
+// and a scale that needs all 17 digits.
+std::vector<ModbusBlock> EveryBlockKeySet() {
+  ModbusBlock pose{10, 16, "holding", {}};
+  const char* names[] = {"x", "y", "z", "qw", "qx", "qy", "qz"};
+  for (int i = 0; i < 7; ++i) {
+    pose.fields.push_back({names[i], 2 * i, "float32", "ABCD", 1.0, i < 3 ? "mm" : ""});
+  }
+  pose.fields[0].word_order = "DCBA";
+  pose.fields[6].word_order = "badc";  // the codec takes either case
+  pose.fields.push_back({"tool_id", 14, "uint16", "BADC", 1.0, ""});
+  pose.fields.push_back({"mode", 15, "int16", "ABCD", 1.0, ""});
+  ModbusBlock force{200, 6, "input", {}};
+  force.fields.push_back({"fz", 0, "int32", "CDAB", 0.01, "N"});
+  force.fields.push_back({"fx", 2, "int16", "ABCD", 0.10000000000000001, "N"});
+  force.fields.push_back({"fy", 3, "int16", "ABCD", -0.1, "N"});
+  force.fields.push_back({"count", 4, "uint32", "ABCD", 3, ""});
+  return {pose, force};
+}
+
+// A modbus-tcp link with every key of its own set.
+DaemonConfig EveryModbusTcpKeySet() {
+  DaemonConfig c = WithoutCannelloni(EveryKeySet());
+  c.cell_link_kind = "modbus-tcp";
+  c.cell_link_host = "10.1.2.3";
+  c.cell_link_port = 1502;
+  c.cell_link_unit_id = 0;
+  c.cell_link_rate_hz = 250;
+  c.cell_link_response_timeout_ms = 3;
+  c.cell_link_byte_timeout_ms = 2;
+  c.cell_link_reconnect_min_ms = 10;
+  c.cell_link_reconnect_max_ms = 500;
+  c.cell_link_stale_periods = 12;
+  c.cell_link_pose_frame = "flange";
+  c.cell_link_blocks = EveryBlockKeySet();
+  return c;
+}
+
+// A modbus-rtu link with the serial keys set (rate_hz needs all 17 digits).
+DaemonConfig EveryModbusRtuKeySet() {
+  DaemonConfig c = WithoutCannelloni(EveryKeySet());
+  c.cell_link_kind = "modbus-rtu";
+  c.cell_link_device = "/dev/ttyUSB1";
+  c.cell_link_baud = 19200;
+  c.cell_link_parity = "E";
+  c.cell_link_data_bits = 7;
+  c.cell_link_stop_bits = 2;
+  c.cell_link_rs485 = true;
+  c.cell_link_unit_id = 17;
+  c.cell_link_rate_hz = 33.333333333333336;
+  c.cell_link_blocks = EveryBlockKeySet();
+  return c;
+}
+
+// A replay of a candump log.
+DaemonConfig EveryReplayKeySet() {
+  DaemonConfig c = WithoutCannelloni(EveryKeySet());
+  c.cell_link_kind = "replay";
+  c.cell_link_file = WriteFile("every/cell.log", "(1436509052.249713) vcan0 123#11223344\n");
   return c;
 }
 
@@ -207,19 +321,25 @@ TEST(DaemonConfig, ExampleFileWritesEveryKey) {
   // in the example (an empty [[auth.tokens]] cannot be written), so it is documented, not set.
   const toml::table example =
       toml::parse_file(std::string(SURFGRIND_SOURCE_DIR) + "/deploy/surfgrindd.toml");
+  // So is the Modbus register map (no kind of the example's uses one).
   std::set<std::string> expected = DocumentedKeyNames();
   expected.erase("auth.tokens");
+  expected.erase("cell_link.blocks");
   EXPECT_EQ(KeysOf(example), expected);
   std::ifstream in(std::string(SURFGRIND_SOURCE_DIR) + "/deploy/surfgrindd.toml");
   const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
   EXPECT_NE(text.find("# [[auth.tokens]]"), std::string::npos);
+  EXPECT_NE(text.find("# [[cell_link.blocks]]"), std::string::npos);
+  EXPECT_NE(text.find("# [[cell_link.blocks.fields]]"), std::string::npos);
 }
 
 TEST(DaemonConfig, EveryKeyIsSetInTheRoundTripConfig) {
   // Guards the next test: a key left at its default would not be tested by the round trip.
-  // (Two configs: some keys exclude each other, e.g. a socketcan channel and a cannelloni peer.)
+  // (Several configs: some keys exclude each other, e.g. a socketcan channel and a cannelloni
+  // peer, or a serial device and a TCP host.)
   std::set<std::string> changed;
-  for (const DaemonConfig& c : {EveryKeySet(), EveryOtherKeySet()}) {
+  for (const DaemonConfig& c : {EveryKeySet(), EveryOtherKeySet(), EveryModbusTcpKeySet(),
+                                EveryModbusRtuKeySet(), EveryReplayKeySet()}) {
     const ReloadPlan diff = ReloadableDiff(DaemonConfig{}, c);
     changed.insert(diff.applied.begin(), diff.applied.end());
     changed.insert(diff.need_restart.begin(), diff.need_restart.end());
@@ -228,14 +348,17 @@ TEST(DaemonConfig, EveryKeyIsSetInTheRoundTripConfig) {
 }
 
 TEST(DaemonConfig, ToTomlParsesBackToAnEqualConfig) {
-  for (const DaemonConfig& c : {EveryKeySet(), EveryOtherKeySet()}) {
-    EXPECT_NO_THROW(Validate(c));
+  for (const DaemonConfig& c : {EveryKeySet(), EveryOtherKeySet(), EveryModbusTcpKeySet(),
+                                EveryModbusRtuKeySet(), EveryReplayKeySet()}) {
+    EXPECT_NO_THROW(Validate(c)) << c.cell_link_kind;
     const std::string text = ToToml(c, /*redact_tokens=*/false);
     const DaemonConfig back = ParseConfig(text, "printed.toml");
     EXPECT_EQ(back, c) << text;
-    // Printed as a complete TOML document with every key.
+    // Printed as a complete TOML document with every key (the register map when there is one).
     std::set<std::string> printed = KeysOf(toml::parse(text));
-    EXPECT_EQ(printed, DocumentedKeyNames());
+    std::set<std::string> expected = DocumentedKeyNames();
+    if (c.cell_link_blocks.empty()) expected.erase("cell_link.blocks");
+    EXPECT_EQ(printed, expected) << c.cell_link_kind;
   }
   // The defaults too.
   EXPECT_EQ(ParseConfig(ToToml(DaemonConfig{}), "defaults.toml"), DaemonConfig{});
@@ -533,7 +656,8 @@ INSTANTIATE_TEST_SUITE_P(
         // The cell link and the calibration.
         BadCase{"CellLinkKind", "[cell_link]\nkind = \"modbus\"\n",
                 "surfgrindd.toml: cell_link.kind",
-                "must be \"\", \"cannelloni\", \"socketcan\" or \"loopback\", got \"modbus\""},
+                "must be \"\", \"cannelloni\", \"socketcan\", \"loopback\", \"replay\", "
+                "\"modbus-tcp\" or \"modbus-rtu\", got \"modbus\""},
         BadCase{"CellLinkUnknownKey", "[cell_link]\nremote_host = \"1.2.3.4\"\n",
                 "surfgrindd.toml: cell_link.remote_host", "unknown key; did you mean remote_port?"},
         BadCase{"CellLinkPortTooLarge", "[cell_link]\nlocal_port = 70000\n",
@@ -593,6 +717,362 @@ INSTANTIATE_TEST_SUITE_P(
                 "is set but calibration.mount = \"wheel_on_robot\" does not use it (it uses x_bw "
                 "and x_tc)"}),
     [](const testing::TestParamInfo<BadCase>& p) { return std::string(p.param.name); });
+
+// ---- The Modbus cell link and the PLC's handshake server --------------------------------------
+
+// A valid modbus-tcp [cell_link], with `extra` keys in the table: a pose as float32 in holding
+// registers 0..13 and a force, fz, as an int32 in hundredths of a N (word swapped) in input
+// registers 100..101. With `from`, its first occurrence in the map is replaced by `to`.
+std::string ModbusToml(const std::string& extra = "", const std::string& from = "",
+                       const std::string& to = "") {
+  std::string t = "[cell_link]\nkind = \"modbus-tcp\"\nport = 1502\n" + extra +
+                  "\n[[cell_link.blocks]]\nstart_address = 0\ncount = 14\n";
+  const char* names[] = {"x", "y", "z", "qw", "qx", "qy", "qz"};
+  for (int i = 0; i < 7; ++i) {
+    t += std::string("\n[[cell_link.blocks.fields]]\nname = \"") + names[i] +
+         "\"\noffset = " + std::to_string(2 * i) + "\ntype = \"float32\"\n" +
+         (i < 3 ? "unit = \"mm\"\n" : "");
+  }
+  t += "\n[[cell_link.blocks]]\nstart_address = 100\ncount = 2\nfunction = \"input\"\n"
+       "\n[[cell_link.blocks.fields]]\nname = \"fz\"\noffset = 0\ntype = \"int32\"\n"
+       "word_order = \"CDAB\"\nscale = 0.01\nunit = \"N\"\n";
+  if (!from.empty()) {
+    const size_t at = t.find(from);
+    EXPECT_NE(at, std::string::npos) << from;
+    if (at != std::string::npos) t.replace(at, from.size(), to);
+  }
+  return t;
+}
+
+// The same map over RTU on /dev/ttyUSB0, with `extra` keys.
+std::string ModbusRtuToml(const std::string& extra) {
+  return ModbusToml("device = \"/dev/ttyUSB0\"\n" + extra, "kind = \"modbus-tcp\"\nport = 1502\n",
+                    "kind = \"modbus-rtu\"\n");
+}
+
+const std::string kCannelloniPeer =
+    "kind = \"cannelloni\"\nremote_address = \"127.0.0.1\"\nremote_port = 9\n";
+
+INSTANTIATE_TEST_SUITE_P(
+    Modbus, BadConfig,
+    testing::Values(
+        // Keys of another kind.
+        BadCase{"ModbusKeyUnderCannelloni", "[cell_link]\n" + kCannelloniPeer + "unit_id = 3\n",
+                "surfgrindd.toml: cell_link.unit_id",
+                "is set but cell_link.kind = \"cannelloni\" does not use it"},
+        BadCase{"ModbusMapUnderCannelloni",
+                ModbusToml("", "kind = \"modbus-tcp\"\nport = 1502\n", kCannelloniPeer),
+                "surfgrindd.toml: cell_link.blocks",
+                "is set but cell_link.kind = \"cannelloni\" does not use it"},
+        BadCase{"ModbusHostWithoutALink", "[cell_link]\nhost = \"10.0.0.1\"\n",
+                "surfgrindd.toml: cell_link.host",
+                "is set but no cell link (cell_link.kind = \"\") does not use it"},
+        BadCase{"TcpHostUnderRtu", ModbusRtuToml("host = \"10.0.0.1\"\n"),
+                "surfgrindd.toml: cell_link.host",
+                "is set but cell_link.kind = \"modbus-rtu\" does not use it"},
+        BadCase{"SerialKeyUnderTcp", ModbusToml("baud = 9600\n"), "surfgrindd.toml: cell_link.baud",
+                "is set but cell_link.kind = \"modbus-tcp\" does not use it"},
+        BadCase{"CanBaseIdUnderModbus", ModbusToml("base_id = 0x200\n"),
+                "surfgrindd.toml: cell_link.base_id",
+                "is set but cell_link.kind = \"modbus-tcp\" does not use it"},
+        BadCase{"CannelloniPeerUnderModbus", ModbusToml("remote_port = 9\n"),
+                "surfgrindd.toml: cell_link.remote_port",
+                "is set but cell_link.kind = \"modbus-tcp\" does not use it"},
+        BadCase{"ReplayFileUnderSocketcan",
+                "[cell_link]\nkind = \"socketcan\"\nchannel = \"can0\"\nfile = \"x.log\"\n",
+                "surfgrindd.toml: cell_link.file",
+                "is set but cell_link.kind = \"socketcan\" does not use it"},
+        BadCase{"ReplayWithoutFile", "[cell_link]\nkind = \"replay\"\n",
+                "surfgrindd.toml: cell_link.file",
+                "is empty but cell_link.kind is \"replay\"; name the candump -L log to play"},
+        BadCase{"ReplayOfAMissingLog", "[cell_link]\nkind = \"replay\"\nfile = \"no/such.log\"\n",
+                "surfgrindd.toml: cell_link.file",
+                "names " + (Dir() / "no/such.log").string() + ", which does not exist"},
+        BadCase{"LoopbackWithoutChannel", "[cell_link]\nkind = \"loopback\"\n",
+                "surfgrindd.toml: cell_link.channel",
+                "is empty but cell_link.kind is \"loopback\"; name the in-process bus"},
+        // Enumerations the register map's parsers refuse.
+        BadCase{"FieldType", ModbusToml("", "type = \"int32\"", "type = \"float\""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].type",
+                "must be \"int16\", \"uint16\", \"int32\", \"uint32\" or \"float32\", got "
+                "\"float\""},
+        BadCase{"FieldWordOrder", ModbusToml("", "word_order = \"CDAB\"", "word_order = \"CDBA\""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].word_order",
+                "must be \"ABCD\", \"CDAB\", \"BADC\" or \"DCBA\", got \"CDBA\""},
+        BadCase{"BlockFunction", ModbusToml("", "function = \"input\"", "function = \"coils\""),
+                "surfgrindd.toml: cell_link.blocks[1].function",
+                "must be \"holding\" (FC3) or \"input\" (FC4), got \"coils\""},
+        BadCase{"PoseFrame", ModbusToml("pose_frame = \"base\"\n"),
+                "surfgrindd.toml: cell_link.pose_frame",
+                "must be \"tool\" or \"flange\", got \"base\""},
+        BadCase{"Parity", ModbusRtuToml("parity = \"X\"\n"), "surfgrindd.toml: cell_link.parity",
+                "must be \"N\", \"E\" or \"O\" (none, even, odd), got \"X\""},
+        // PollerConfig::Validate and BlockConfig::Validate, named by the config key.
+        BadCase{"FieldBeyondTheBlock", ModbusToml("", "offset = 12", "offset = 13"),
+                "surfgrindd.toml: cell_link.blocks[0].fields[6].offset",
+                "13: the float32 needs registers 13..14, beyond the block of 14 registers"},
+        BadCase{"FieldsOverlap", ModbusToml("", "offset = 12", "offset = 10"),
+                "surfgrindd.toml: cell_link.blocks[0].fields[6].offset",
+                "10: register 10 is also used by fields[5] ('qy')"},
+        BadCase{"BlockOverOneRead", ModbusToml("", "count = 14", "count = 126"),
+                "surfgrindd.toml: cell_link.blocks[0].count",
+                "126 is outside 1..125 (one read returns at most 125 registers)"},
+        BadCase{"BlockPastTheLastAddress",
+                ModbusToml("", "start_address = 100", "start_address = 65535"),
+                "surfgrindd.toml: cell_link.blocks[1].count",
+                "the block 65535..65536 runs past the last address 65535"},
+        BadCase{"FieldNameInTwoBlocks", ModbusToml("", "name = \"fz\"", "name = \"x\""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].name",
+                "'x' is already used by another block"},
+        BadCase{"FieldName", ModbusToml("", "name = \"fz\"", "name = \"Fz\""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].name",
+                "'Fz' is not a name of [a-z0-9_]+"},
+        BadCase{"PoseIncomplete", ModbusToml("", "name = \"qz\"", "name = \"q4\""),
+                "surfgrindd.toml: cell_link.blocks",
+                "a pose needs x, y, z, qw, qx, qy, qz; missing qz"},
+        BadCase{"PoseUnit", ModbusToml("", "unit = \"mm\"", "unit = \"cm\""),
+                "surfgrindd.toml: cell_link.blocks[0].fields[0].unit",
+                "'cm' for pose field 'x', expected 'mm'"},
+        BadCase{"ZeroScale", ModbusToml("", "scale = 0.01", "scale = 0"),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].scale",
+                "0 is not a finite, non-zero factor"},
+        BadCase{"NanScale", ModbusToml("", "scale = 0.01", "scale = nan"),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].scale",
+                "nan is not a finite, non-zero factor"},
+        BadCase{"NoBlocks", "[cell_link]\nkind = \"modbus-tcp\"\n",
+                "surfgrindd.toml: cell_link.blocks", "empty: nothing to poll"},
+        BadCase{"NeitherPoseNorForce",
+                "[cell_link]\nkind = \"modbus-tcp\"\n[[cell_link.blocks]]\nstart_address = 0\n"
+                "count = 1\n[[cell_link.blocks.fields]]\nname = \"temp\"\noffset = 0\n"
+                "type = \"int16\"\n",
+                "surfgrindd.toml: cell_link.blocks",
+                "the map has neither a pose (fields x, y, z, qw, qx, qy, qz) nor a force (field "
+                "fz): live mode would get nothing from it"},
+        BadCase{"ResponseTimeoutZero", ModbusToml("response_timeout_ms = 0\n"),
+                "surfgrindd.toml: cell_link.response_timeout_ms", "0 ms is outside 1..10000 ms"},
+        BadCase{"ByteTimeoutTooLong", ModbusToml("byte_timeout_ms = 10001\n"),
+                "surfgrindd.toml: cell_link.byte_timeout_ms", "10001 ms is outside 1..10000 ms"},
+        BadCase{"ReconnectMaxBelowMin",
+                ModbusToml("reconnect_min_ms = 100\nreconnect_max_ms = 50\n"),
+                "surfgrindd.toml: cell_link.reconnect_max_ms", "50 ms is outside 100..600000 ms"},
+        BadCase{"ReconnectMinZero", ModbusToml("reconnect_min_ms = 0\n"),
+                "surfgrindd.toml: cell_link.reconnect_min_ms", "0 ms is outside 1..60000 ms"},
+        BadCase{"RateOverTheController", ModbusToml("rate_hz = 300\n"),
+                "surfgrindd.toml: cell_link.rate_hz", "300 is outside (0, 250] Hz"},
+        BadCase{"RateZero", ModbusToml("rate_hz = 0.0\n"), "surfgrindd.toml: cell_link.rate_hz",
+                "0 is outside (0, 250] Hz"},
+        BadCase{"RateNotANumber", ModbusToml("rate_hz = \"fast\"\n"),
+                "surfgrindd.toml: cell_link.rate_hz", "must be a number, got a string"},
+        BadCase{"StalePeriodsZero", ModbusToml("stale_periods = 0\n"),
+                "surfgrindd.toml: cell_link.stale_periods", "0 is outside 1..1000"},
+        BadCase{"UnitIdOverTcp", ModbusToml("unit_id = 256\n"),
+                "surfgrindd.toml: cell_link.unit_id", "256 is outside 0..255"},
+        BadCase{"TcpPortZero", ModbusToml("", "port = 1502", "port = 0"),
+                "surfgrindd.toml: cell_link.port", "0 is outside 1..65535"},
+        BadCase{"TcpHostName", ModbusToml("host = \"plc.local\"\n"),
+                "surfgrindd.toml: cell_link.host", "'plc.local' is not an IPv4 address"},
+        BadCase{"RtuWithoutDevice",
+                ModbusToml("", "kind = \"modbus-tcp\"\nport = 1502\n", "kind = \"modbus-rtu\"\n"),
+                "surfgrindd.toml: cell_link.device",
+                "empty: RTU needs a serial device (/dev/ttyUSB0)"},
+        BadCase{"RtuDataBits", ModbusRtuToml("data_bits = 9\n"),
+                "surfgrindd.toml: cell_link.data_bits", "9 is outside 5..8"},
+        BadCase{"RtuStopBits", ModbusRtuToml("stop_bits = 3\n"),
+                "surfgrindd.toml: cell_link.stop_bits", "3 is not 1 or 2"},
+        BadCase{"RtuBaud", ModbusRtuToml("baud = 0\n"), "surfgrindd.toml: cell_link.baud",
+                "0 is not a positive baud rate"},
+        BadCase{"RtuUnitIdZero", ModbusRtuToml("unit_id = 0\n"),
+                "surfgrindd.toml: cell_link.unit_id", "0 is outside 1..247 (RTU)"},
+        BadCase{"UnitIdBeyondAnInt", ModbusToml("unit_id = 99999999999\n"),
+                "surfgrindd.toml: cell_link.unit_id", "must be <= 2147483647, got 99999999999"},
+        // The shape of [[cell_link.blocks]] in the file.
+        BadCase{"BlocksAsOneTable",
+                "[cell_link]\nkind = \"modbus-tcp\"\n[cell_link.blocks]\ncount = 1\n",
+                "surfgrindd.toml: cell_link.blocks",
+                "must be an array of tables ([[cell_link.blocks]] start_address, count, function, "
+                "fields), got a table"},
+        BadCase{"BlocksAsValues", "[cell_link]\nkind = \"modbus-tcp\"\nblocks = [1, 2]\n",
+                "surfgrindd.toml: cell_link.blocks[0]",
+                "must be a table (start_address, count, function, fields), got an integer"},
+        BadCase{"BlockUnknownKey",
+                ModbusToml("", "start_address = 100", "start_adress = 100\nstart_address = 100"),
+                "surfgrindd.toml: cell_link.blocks[1].start_adress",
+                "unknown key; did you mean start_address?"},
+        BadCase{"BlockWithoutCount", ModbusToml("", "count = 2\n", ""),
+                "surfgrindd.toml: cell_link.blocks[1].count", "is missing"},
+        BadCase{"BlockCountAsString", ModbusToml("", "count = 2\n", "count = \"2\"\n"),
+                "surfgrindd.toml: cell_link.blocks[1].count", "must be an integer, got a string"},
+        BadCase{"FieldUnknownKey", ModbusToml("", "unit = \"N\"", "units = \"N\""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].units",
+                "unknown key; did you mean unit?"},
+        BadCase{"FieldWithoutType", ModbusToml("", "type = \"int32\"\n", ""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].type", "is missing"},
+        BadCase{"FieldScaleAsString", ModbusToml("", "scale = 0.01", "scale = \"0.01\""),
+                "surfgrindd.toml: cell_link.blocks[1].fields[0].scale",
+                "must be a number, got a string"},
+        // [modbus_server]: HandshakeServerConfig::Validate, named by the config key.
+        BadCase{"ModbusServerPort", "[modbus_server]\nport = 70000\n",
+                "surfgrindd.toml: modbus_server.port", "70000 is outside 0..65535"},
+        BadCase{"ModbusServerMaxClients", "[modbus_server]\nmax_clients = 0\n",
+                "surfgrindd.toml: modbus_server.max_clients", "0 is outside 1..64"},
+        BadCase{"ModbusServerHeartbeat", "[modbus_server]\nheartbeat_period_ms = 5\n",
+                "surfgrindd.toml: modbus_server.heartbeat_period_ms",
+                "5 ms is outside 10..10000 ms"},
+        BadCase{"ModbusServerPlcHeartbeat", "[modbus_server]\nplc_heartbeat_period_ms = 20000\n",
+                "surfgrindd.toml: modbus_server.plc_heartbeat_period_ms",
+                "20000 ms is outside 10..10000 ms"},
+        BadCase{"ModbusServerPlcStale", "[modbus_server]\nplc_stale_periods = 101\n",
+                "surfgrindd.toml: modbus_server.plc_stale_periods", "101 is outside 1..100"},
+        BadCase{"ModbusServerFrameTimeout", "[modbus_server]\nframe_timeout_ms = 1\n",
+                "surfgrindd.toml: modbus_server.frame_timeout_ms", "1 ms is outside 10..60000 ms"},
+        BadCase{"ModbusServerIdleTimeout", "[modbus_server]\nidle_timeout_ms = 50\n",
+                "surfgrindd.toml: modbus_server.idle_timeout_ms",
+                "50 ms is outside 100..86400000 ms"},
+        BadCase{"ModbusServerWordOrder", "[modbus_server]\nword_order = \"ABDC\"\n",
+                "surfgrindd.toml: modbus_server.word_order",
+                "must be \"ABCD\", \"CDAB\", \"BADC\" or \"DCBA\", got \"ABDC\""},
+        BadCase{"ModbusServerBindName", "[modbus_server]\nbind_address = \"localhost\"\n",
+                "surfgrindd.toml: modbus_server.bind_address",
+                "'localhost' is not an IPv4 address"},
+        BadCase{"ModbusServerBeyondLoopback",
+                "[modbus_server]\nenabled = true\nbind_address = \"0.0.0.0\"\n",
+                "surfgrindd.toml: modbus_server.bind_address",
+                "\"0.0.0.0\" is beyond loopback; Modbus TCP has no authentication, so anyone who "
+                "reaches the port could validate and release programs. To serve the PLC there "
+                "anyway (an isolated cell network), set server.allow_insecure_remote = true or "
+                "pass --allow-insecure-remote"},
+        BadCase{"ModbusServerOnTheMetricsPort", "[modbus_server]\nenabled = true\nport = 9464\n",
+                "surfgrindd.toml: modbus_server.port",
+                "9464 is the port of metrics.listen (\"127.0.0.1:9464\"); the Modbus server needs "
+                "a port of its own"},
+        BadCase{"ModbusServerEnabledAsString", "[modbus_server]\nenabled = \"yes\"\n",
+                "surfgrindd.toml: modbus_server.enabled",
+                "must be a boolean (true or false), got a string"},
+        BadCase{"ModbusServerUnknownKey", "[modbus_server]\nenable = true\n",
+                "surfgrindd.toml: modbus_server.enable", "unknown key; did you mean enabled?"}),
+    [](const testing::TestParamInfo<BadCase>& p) { return std::string(p.param.name); });
+
+TEST(DaemonConfig, ModbusCellLinkIsReadAsWrittenAndBecomesThePollersConfig) {
+  const DaemonConfig c = ParseAndValidate(ModbusToml(
+      "host = \"127.0.0.2\"\nunit_id = 9\nrate_hz = 250\nresponse_timeout_ms = 3\n"
+      "byte_timeout_ms = 2\nreconnect_min_ms = 10\nreconnect_max_ms = 400\nstale_periods = 8\n"
+      "pose_frame = \"flange\"\n"));
+  EXPECT_EQ(c.cell_link_kind, "modbus-tcp");
+  ASSERT_EQ(c.cell_link_blocks.size(), 2u);
+  EXPECT_EQ(c.cell_link_blocks[0].start_address, 0);
+  EXPECT_EQ(c.cell_link_blocks[0].count, 14);
+  EXPECT_EQ(c.cell_link_blocks[0].function, "holding");  // the default
+  ASSERT_EQ(c.cell_link_blocks[0].fields.size(), 7u);
+  EXPECT_EQ(c.cell_link_blocks[0].fields[3], (ModbusField{"qw", 6, "float32", "ABCD", 1.0, ""}));
+  EXPECT_EQ(c.cell_link_blocks[1].fields,
+            (std::vector<ModbusField>{{"fz", 0, "int32", "CDAB", 0.01, "N"}}));
+
+  namespace mb = drivers::modbus;
+  const mb::PollerConfig p = ModbusPollerConfigOf(c);
+  EXPECT_EQ(p.transport, mb::Transport::kTcp);
+  EXPECT_EQ(p.host, "127.0.0.2");
+  EXPECT_EQ(p.port, 1502);
+  EXPECT_EQ(p.unit_id, 9);
+  EXPECT_EQ(p.rate_hz, 250.0);
+  EXPECT_EQ(p.response_timeout, std::chrono::milliseconds(3));
+  EXPECT_EQ(p.byte_timeout, std::chrono::milliseconds(2));
+  EXPECT_EQ(p.reconnect_min, std::chrono::milliseconds(10));
+  EXPECT_EQ(p.reconnect_max, std::chrono::milliseconds(400));
+  EXPECT_EQ(p.stale_periods, 8);
+  EXPECT_EQ(p.pose_frame, drivers::PoseFrame::kFlange);
+  ASSERT_EQ(p.blocks.size(), 2u);
+  EXPECT_EQ(p.blocks[1].start_address, 100);
+  EXPECT_EQ(p.blocks[1].count, 2);
+  EXPECT_EQ(p.blocks[1].function, mb::RegisterFunction::kInput);
+  ASSERT_EQ(p.blocks[1].fields.size(), 1u);
+  EXPECT_EQ(p.blocks[1].fields[0].type, mb::ValueType::kInt32);
+  EXPECT_EQ(p.blocks[1].fields[0].word_order, mb::WordOrder::kCDAB);
+  EXPECT_EQ(p.blocks[1].fields[0].scale, 0.01);
+  EXPECT_EQ(p.blocks[1].fields[0].unit, "N");
+  EXPECT_EQ(p.blocks[0].fields[0].type, mb::ValueType::kFloat32);
+  EXPECT_EQ(p.blocks[0].fields[0].word_order, mb::WordOrder::kABCD);
+
+  // The RTU keys, and the defaults (PollerConfig's own).
+  const DaemonConfig r = ParseAndValidate(
+      ModbusRtuToml("baud = 9600\nparity = \"O\"\ndata_bits = 7\nstop_bits = 2\nrs485 = true\n"));
+  const mb::PollerConfig q = ModbusPollerConfigOf(r);
+  EXPECT_EQ(q.transport, mb::Transport::kRtu);
+  EXPECT_EQ(q.device, "/dev/ttyUSB0");
+  EXPECT_EQ(q.baud, 9600);
+  EXPECT_EQ(q.parity, 'O');
+  EXPECT_EQ(q.data_bits, 7);
+  EXPECT_EQ(q.stop_bits, 2);
+  EXPECT_TRUE(q.rs485);
+  const mb::PollerConfig defaults;
+  EXPECT_EQ(q.unit_id, defaults.unit_id);
+  EXPECT_EQ(q.rate_hz, defaults.rate_hz);
+  EXPECT_EQ(q.response_timeout, defaults.response_timeout);
+  EXPECT_EQ(q.byte_timeout, defaults.byte_timeout);
+  EXPECT_EQ(q.reconnect_min, defaults.reconnect_min);
+  EXPECT_EQ(q.reconnect_max, defaults.reconnect_max);
+  EXPECT_EQ(q.stale_periods, defaults.stale_periods);
+  EXPECT_EQ(q.pose_frame, defaults.pose_frame);
+  // Not a Modbus kind: no poller config.
+  const Error e = ErrorOf([] { ModbusPollerConfigOf(DaemonConfig{}); });
+  EXPECT_EQ(e.where(), "cell_link.kind");
+  EXPECT_EQ(e.reason(), "\"\" is not a Modbus kind (\"modbus-tcp\", \"modbus-rtu\")");
+}
+
+TEST(DaemonConfig, ModbusServerIsTheHandshakeServersConfig) {
+  namespace mb = drivers::modbus;
+  // The defaults are HandshakeServerConfig's.
+  const mb::HandshakeServerConfig d = ModbusServerConfigOf(DaemonConfig{});
+  const mb::HandshakeServerConfig hd;
+  EXPECT_FALSE(DaemonConfig{}.modbus_server_enabled);
+  EXPECT_EQ(d.bind_address, hd.bind_address);
+  EXPECT_EQ(d.port, hd.port);
+  EXPECT_EQ(d.max_clients, hd.max_clients);
+  EXPECT_EQ(d.word_order, hd.word_order);
+  EXPECT_EQ(d.heartbeat_period, hd.heartbeat_period);
+  EXPECT_EQ(d.plc_heartbeat_period, hd.plc_heartbeat_period);
+  EXPECT_EQ(d.plc_stale_periods, hd.plc_stale_periods);
+  EXPECT_EQ(d.frame_timeout, hd.frame_timeout);
+  EXPECT_EQ(d.idle_timeout, hd.idle_timeout);
+  const DaemonConfig c = ParseAndValidate(
+      "[modbus_server]\nenabled = true\nport = 1502\nmax_clients = 2\nword_order = \"DCBA\"\n"
+      "heartbeat_period_ms = 20\nplc_heartbeat_period_ms = 250\nplc_stale_periods = 4\n"
+      "frame_timeout_ms = 100\nidle_timeout_ms = 0\n");
+  const mb::HandshakeServerConfig s = ModbusServerConfigOf(c);
+  EXPECT_EQ(s.bind_address, "127.0.0.1");
+  EXPECT_EQ(s.port, 1502);
+  EXPECT_EQ(s.max_clients, 2);
+  EXPECT_EQ(s.word_order, mb::WordOrder::kDCBA);
+  EXPECT_EQ(s.heartbeat_period, std::chrono::milliseconds(20));
+  EXPECT_EQ(s.plc_heartbeat_period, std::chrono::milliseconds(250));
+  EXPECT_EQ(s.plc_stale_periods, 4);
+  EXPECT_EQ(s.frame_timeout, std::chrono::milliseconds(100));
+  EXPECT_EQ(s.idle_timeout, std::chrono::milliseconds(0));
+  EXPECT_EQ(ReloadableDiff(DaemonConfig{}, c).need_restart.size(), 9u);  // all but bind_address
+}
+
+TEST(DaemonConfig, ModbusServerBeyondLoopbackNeedsTheInsecureOptionAndIsWarnedAbout) {
+  const std::string server = "[modbus_server]\nenabled = true\nbind_address = \"0.0.0.0\"\n";
+  const DaemonConfig c =
+      ParseAndValidate("[server]\nallow_insecure_remote = true\n" + server + "port = 1502\n");
+  const std::vector<std::string> warnings = Warnings(c);
+  EXPECT_NE(std::find(warnings.begin(), warnings.end(),
+                      "modbus_server.bind_address 0.0.0.0 is beyond loopback: whoever reaches port "
+                      "1502 can validate and release programs (Modbus TCP has no authentication; "
+                      "server.allow_insecure_remote)"),
+            warnings.end());
+  // The option is in use, even with the API on loopback.
+  for (const std::string& w : warnings) {
+    EXPECT_EQ(w.find("server.allow_insecure_remote has no effect"), std::string::npos) << w;
+  }
+  // The flag does it too.
+  const fs::path file = WriteFile("modbus/remote.toml", server + "port = 1502\n");
+  Flags flags;
+  flags.config_file = file;
+  flags.allow_insecure_remote = true;
+  EXPECT_NO_THROW(Resolve(flags));
+  // Disabled, the address is not served: nothing to refuse.
+  EXPECT_NO_THROW(ParseAndValidate("[modbus_server]\nbind_address = \"0.0.0.0\"\n"));
+}
 
 TEST(DaemonConfig, CellLinkAndCalibrationAreReadAsWritten) {
   const DaemonConfig c = ParseAndValidate(
@@ -908,6 +1388,59 @@ TEST(ConfigReload, EachChangedKeyIsClassifiedAsDocumented) {
     if (key == "cell_link.remote_port") one.cell_link_remote_port = every.cell_link_remote_port;
     if (key == "cell_link.channel") one.cell_link_channel = other.cell_link_channel;
     if (key == "cell_link.base_id") one.cell_link_base_id = every.cell_link_base_id;
+    const DaemonConfig tcp = EveryModbusTcpKeySet(), rtu = EveryModbusRtuKeySet();
+    if (key == "cell_link.file") one.cell_link_file = EveryReplayKeySet().cell_link_file;
+    if (key == "cell_link.host") one.cell_link_host = tcp.cell_link_host;
+    if (key == "cell_link.port") one.cell_link_port = tcp.cell_link_port;
+    if (key == "cell_link.device") one.cell_link_device = rtu.cell_link_device;
+    if (key == "cell_link.baud") one.cell_link_baud = rtu.cell_link_baud;
+    if (key == "cell_link.parity") one.cell_link_parity = rtu.cell_link_parity;
+    if (key == "cell_link.data_bits") one.cell_link_data_bits = rtu.cell_link_data_bits;
+    if (key == "cell_link.stop_bits") one.cell_link_stop_bits = rtu.cell_link_stop_bits;
+    if (key == "cell_link.rs485") one.cell_link_rs485 = rtu.cell_link_rs485;
+    if (key == "cell_link.unit_id") one.cell_link_unit_id = tcp.cell_link_unit_id;
+    if (key == "cell_link.rate_hz") one.cell_link_rate_hz = tcp.cell_link_rate_hz;
+    if (key == "cell_link.response_timeout_ms") {
+      one.cell_link_response_timeout_ms = tcp.cell_link_response_timeout_ms;
+    }
+    if (key == "cell_link.byte_timeout_ms") {
+      one.cell_link_byte_timeout_ms = tcp.cell_link_byte_timeout_ms;
+    }
+    if (key == "cell_link.reconnect_min_ms") {
+      one.cell_link_reconnect_min_ms = tcp.cell_link_reconnect_min_ms;
+    }
+    if (key == "cell_link.reconnect_max_ms") {
+      one.cell_link_reconnect_max_ms = tcp.cell_link_reconnect_max_ms;
+    }
+    if (key == "cell_link.stale_periods") one.cell_link_stale_periods = tcp.cell_link_stale_periods;
+    if (key == "cell_link.pose_frame") one.cell_link_pose_frame = tcp.cell_link_pose_frame;
+    if (key == "cell_link.blocks") one.cell_link_blocks = tcp.cell_link_blocks;
+    if (key == "modbus_server.enabled") one.modbus_server_enabled = every.modbus_server_enabled;
+    if (key == "modbus_server.bind_address") {
+      one.modbus_server_bind_address = every.modbus_server_bind_address;
+    }
+    if (key == "modbus_server.port") one.modbus_server_port = every.modbus_server_port;
+    if (key == "modbus_server.max_clients") {
+      one.modbus_server_max_clients = every.modbus_server_max_clients;
+    }
+    if (key == "modbus_server.word_order") {
+      one.modbus_server_word_order = every.modbus_server_word_order;
+    }
+    if (key == "modbus_server.heartbeat_period_ms") {
+      one.modbus_server_heartbeat_period_ms = every.modbus_server_heartbeat_period_ms;
+    }
+    if (key == "modbus_server.plc_heartbeat_period_ms") {
+      one.modbus_server_plc_heartbeat_period_ms = every.modbus_server_plc_heartbeat_period_ms;
+    }
+    if (key == "modbus_server.plc_stale_periods") {
+      one.modbus_server_plc_stale_periods = every.modbus_server_plc_stale_periods;
+    }
+    if (key == "modbus_server.frame_timeout_ms") {
+      one.modbus_server_frame_timeout_ms = every.modbus_server_frame_timeout_ms;
+    }
+    if (key == "modbus_server.idle_timeout_ms") {
+      one.modbus_server_idle_timeout_ms = every.modbus_server_idle_timeout_ms;
+    }
     if (key == "calibration.mount") one.calibration_mount = other.calibration_mount;
     if (key == "calibration.x_tw") one.calibration_x_tw = every.calibration_x_tw;
     if (key == "calibration.x_bc") one.calibration_x_bc = every.calibration_x_bc;

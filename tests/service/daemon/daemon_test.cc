@@ -8,9 +8,11 @@
 
 #include <atomic>
 #include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <thread>
 
+#include "../../drivers/modbus/modbus_test_support.h"
 #include "daemon/server.h"
 #include "surfgrind/drivers/loopback_link.h"
 #include "surfgrind/drivers/loopback_sources.h"
@@ -66,8 +68,10 @@ v1::SimulationResult Offline(const v1::Job& job) {
 
 class DaemonTest : public ::testing::Test {
  protected:
-  void StartDaemon(std::vector<Token> tokens = {}, int workers = 2, int queue = 64) {
+  void StartDaemon(std::vector<Token> tokens = {}, int workers = 2, int queue = 64,
+                   std::optional<drivers::modbus::HandshakeServerConfig> plc = std::nullopt) {
     ServerSettings s;
+    s.plc = std::move(plc);
     s.store_dir = dir_;
     s.tokens = std::move(tokens);
     s.jobs.workers = workers;
@@ -86,6 +90,7 @@ class DaemonTest : public ::testing::Test {
     workpieces_ = v1::WorkpieceService::NewStub(channel_);
     queries_ = v1::ErrorQueryService::NewStub(channel_);
     releases_ = v1::ReleaseService::NewStub(channel_);
+    plc_programs_ = v1::PlcProgramService::NewStub(channel_);
   }
   void SetUp() override {
     spdlog::set_level(spdlog::level::warn);  // the daemon's info lines would drown the output
@@ -147,6 +152,7 @@ class DaemonTest : public ::testing::Test {
   std::unique_ptr<v1::WorkpieceService::Stub> workpieces_;
   std::unique_ptr<v1::ErrorQueryService::Stub> queries_;
   std::unique_ptr<v1::ReleaseService::Stub> releases_;
+  std::unique_ptr<v1::PlcProgramService::Stub> plc_programs_;
 };
 
 TEST_F(DaemonTest, WholeFlowMatchesTheOfflineSimulation) {
@@ -812,6 +818,233 @@ TEST_F(DaemonTest, LiveModeFollowsAReleasedProgramWithMeasuredForces) {
   const auto csv = daemon_->store().ReadArtefact(sub.job_id(), "live.csv");
   ASSERT_TRUE(csv);
   EXPECT_EQ(static_cast<uint64_t>(std::count(csv->begin(), csv->end(), '\n')), state.updates() + 1);
+}
+
+namespace plc {
+
+namespace mb = drivers::modbus;
+using mb::testing::TestClient;
+using mb::testing::WaitUntil;
+
+// The register numbers as docs/PROTOCOLS.md gives them (0-based holding registers), written out
+// here rather than taken from the server's header.
+constexpr int kStatus = 1, kJobState = 2, kAckSeq = 3, kErrorCode = 4, kJobNumber = 6;
+constexpr int kRemovedVolume = 12, kMaxUndercut = 14, kMaxGouge = 16, kVerdict = 18;
+constexpr int kProgramNumber = 36, kPlcHeartbeat = 100, kCommand = 101, kReqSeq = 102;
+constexpr int kCmdProgram = 103, kCmdJob = 105;
+constexpr uint16_t kResultValid = 1u << 2, kReleased = 1u << 8, kStale = 1u << 9;
+constexpr uint16_t kValidate = 1, kRelease = 2, kCancel = 3;
+
+uint32_t U32(const std::vector<uint16_t>& r, int a) { return (uint32_t{r[a]} << 16) | r[a + 1]; }
+int32_t I32(const std::vector<uint16_t>& r, int a) { return static_cast<int32_t>(U32(r, a)); }
+float F32(const std::vector<uint16_t>& r, int a) {
+  const uint32_t bits = U32(r, a);
+  float f;
+  std::memcpy(&f, &bits, sizeof f);
+  return f;
+}
+
+// The PLC: one client for commands, a heartbeat on its own connection every 20 ms.
+class Plc {
+ public:
+  explicit Plc(int port) : client_(port), port_(port) {}
+  ~Plc() { StopHeartbeat(); }
+  void StartHeartbeat() {
+    beating_ = true;
+    beat_ = std::thread([this] {
+      TestClient c(port_);
+      uint16_t n = 0;
+      while (beating_) {
+        c.Write(kPlcHeartbeat, {++n});
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      }
+    });
+  }
+  void StopHeartbeat() {
+    beating_ = false;
+    if (beat_.joinable()) beat_.join();
+  }
+  std::vector<uint16_t> Read() { return client_.Read(0, 107); }
+  // Parameters, then the new request sequence; returns the registers once it is acknowledged.
+  std::vector<uint16_t> Command(uint16_t command, uint32_t program = 0, uint32_t job = 0) {
+    ++seq_;
+    EXPECT_TRUE(client_.Write(kCommand, {command}));
+    EXPECT_TRUE(client_.Write(kCmdProgram,
+                              {static_cast<uint16_t>(program >> 16), static_cast<uint16_t>(program),
+                               static_cast<uint16_t>(job >> 16), static_cast<uint16_t>(job)}));
+    EXPECT_TRUE(client_.Write(kReqSeq, {seq_}));
+    std::vector<uint16_t> r;
+    EXPECT_TRUE(WaitUntil(
+        [&] {
+          r = Read();
+          return r.size() == 107 && r[kAckSeq] == seq_;
+        },
+        std::chrono::seconds(30)))
+        << "command " << command << " not acknowledged";
+    return r;
+  }
+  // Waits until the shown job has a result (the job finished).
+  std::vector<uint16_t> AwaitResult() {
+    std::vector<uint16_t> r;
+    EXPECT_TRUE(WaitUntil(
+        [&] {
+          r = Read();
+          return r.size() == 107 && (r[kStatus] & kResultValid) != 0;
+        },
+        std::chrono::seconds(60)));
+    return r;
+  }
+
+ private:
+  TestClient client_;
+  int port_;
+  uint16_t seq_ = 0;
+  std::atomic<bool> beating_{false};
+  std::thread beat_;
+};
+
+}  // namespace plc
+
+TEST_F(DaemonTest, PlcValidatesAndReleasesStoredProgramsOverModbus) {
+  namespace mb = drivers::modbus;
+  mb::HandshakeServerConfig plc_config;
+  plc_config.port = 0;
+  plc_config.heartbeat_period = std::chrono::milliseconds(20);
+  plc_config.plc_heartbeat_period = std::chrono::milliseconds(50);
+  plc_config.plc_stale_periods = 3;
+  StartDaemon({}, 2, 64, plc_config);
+
+  v1::Job pass_job = SmallJob(5);
+  pass_job.mutable_tolerance()->set_lower_mm(-1);
+  pass_job.mutable_tolerance()->set_upper_mm(1);
+  auto put = [&](uint32_t number, const v1::Job& job, v1::PlcProgram* out = nullptr) {
+    v1::PutPlcProgramRequest req;
+    req.set_number(number);
+    *req.mutable_submit() = RequestOf(job);
+    v1::PlcProgram resp;
+    auto ctx = Ctx();
+    const grpc::Status s = plc_programs_->PutPlcProgram(ctx.get(), req, &resp);
+    if (out) *out = resp;
+    return s;
+  };
+  v1::PlcProgram stored;
+  ASSERT_TRUE(put(7, pass_job, &stored).ok());
+  EXPECT_EQ(stored.number(), 7u);
+  EXPECT_EQ(stored.program_sha256().size(), 64u);
+  ASSERT_TRUE(put(8, SmallJob()).ok());  // 0.2 mm allowance against +-0.02 mm: REJECTED
+  // A program that SubmitProgram would refuse is refused here, naming the field under submit.
+  v1::Job bad = SmallJob();
+  bad.mutable_program()->mutable_paths(0)->mutable_points(0)->set_feed_mm_per_s(std::nan(""));
+  grpc::Status s = put(9, bad);
+  EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_NE(s.error_message().find("submit.program.paths[0].points[0]"), std::string::npos)
+      << s.error_message();
+  EXPECT_EQ(put(0, pass_job).error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+
+  v1::GetLinkStatusRequest lreq;
+  v1::LinkStatus lstatus;
+  {
+    auto ctx = Ctx();
+    ASSERT_TRUE(releases_->GetLinkStatus(ctx.get(), lreq, &lstatus).ok());
+  }
+  ASSERT_TRUE(lstatus.has_plc());
+  const int port = static_cast<int>(lstatus.plc().counters().at("port"));
+  ASSERT_GT(port, 0);
+
+  plc::Plc p(port);
+  p.StartHeartbeat();
+  ASSERT_TRUE(plc::WaitUntil([&] { return (p.Read().at(plc::kStatus) & plc::kStale) == 0; }));
+
+  // An unknown program: NOT FOUND (4), and no job.
+  auto r = p.Command(plc::kValidate, 99);
+  EXPECT_EQ(r[plc::kErrorCode], 4);
+
+  // The passing program: a job, whose result the registers show as GetResult has it.
+  r = p.Command(plc::kValidate, 7);
+  ASSERT_EQ(r[plc::kErrorCode], 0);
+  const uint32_t pass_number = plc::U32(r, plc::kJobNumber);
+  EXPECT_EQ(plc::U32(r, plc::kProgramNumber), 7u);
+  r = p.AwaitResult();
+  EXPECT_EQ(plc::U32(r, plc::kJobNumber), pass_number);
+  EXPECT_EQ(r[plc::kJobState], 5);  // SUCCEEDED
+  EXPECT_EQ(r[plc::kVerdict], 1);   // PASS
+  v1::ListJobsRequest lj;
+  v1::ListJobsResponse jobs;
+  {
+    auto ctx = Ctx();
+    ASSERT_TRUE(jobs_->ListJobs(ctx.get(), lj, &jobs).ok());
+  }
+  ASSERT_EQ(jobs.jobs_size(), 1);
+  const v1::JobSnapshot pass = jobs.jobs(0);
+  EXPECT_EQ(pass.plc_job_number(), pass_number);
+  EXPECT_EQ(pass.plc_program_number(), 7u);
+  EXPECT_EQ(pass.submitted_by(), "plc");
+  EXPECT_EQ(pass.program_sha256(), stored.program_sha256());
+  const v1::SimulationResult pass_result = Result(pass.job_id()).result();
+  EXPECT_EQ(plc::F32(r, plc::kRemovedVolume), static_cast<float>(pass_result.removed_volume_mm3()));
+  EXPECT_GT(pass_result.removed_volume_mm3(), 0);
+  EXPECT_EQ(plc::I32(r, plc::kMaxUndercut), 0);  // inside +-1 mm
+  EXPECT_EQ(plc::I32(r, plc::kMaxGouge), 0);
+
+  // The rejected program: undercut in µm as the result's max error over the band says.
+  r = p.Command(plc::kValidate, 8);
+  ASSERT_EQ(r[plc::kErrorCode], 0);
+  const uint32_t reject_number = plc::U32(r, plc::kJobNumber);
+  EXPECT_EQ(reject_number, pass_number + 1);
+  r = p.AwaitResult();
+  EXPECT_EQ(r[plc::kVerdict], 2);  // REJECTED
+  {
+    auto ctx = Ctx();
+    jobs.Clear();
+    ASSERT_TRUE(jobs_->ListJobs(ctx.get(), lj, &jobs).ok());
+  }
+  const v1::SimulationResult reject_result = Result(jobs.jobs(0).job_id()).result();
+  const double undercut_um = (reject_result.error().max_mm() - reject_result.upper_mm()) * 1000;
+  ASSERT_GT(undercut_um, 100);  // the plate keeps most of its 0.2 mm
+  EXPECT_EQ(plc::I32(r, plc::kMaxUndercut), static_cast<int32_t>(std::lround(undercut_um)));
+
+  // Releasing the REJECTED job is refused (3) and audited; the PASS job is released.
+  r = p.Command(plc::kRelease, 0, reject_number);
+  EXPECT_EQ(r[plc::kErrorCode], 3);
+  EXPECT_EQ(link_->received_count(), 0u);
+  r = p.Command(plc::kRelease, 0, pass_number);
+  ASSERT_EQ(r[plc::kErrorCode], 0);
+  EXPECT_NE(r[plc::kStatus] & plc::kReleased, 0);
+  ASSERT_EQ(link_->received_count(), 1u);
+  EXPECT_EQ(link_->received()[0].program_sha256, stored.program_sha256());
+  v1::ListAuditResponse audit;
+  {
+    auto ctx = Ctx();
+    ASSERT_TRUE(releases_->ListAudit(ctx.get(), v1::ListAuditRequest(), &audit).ok());
+  }
+  ASSERT_EQ(audit.entries_size(), 2);
+  EXPECT_EQ(audit.entries(0).outcome(), "refused");
+  EXPECT_EQ(audit.entries(0).who(), "plc");
+  EXPECT_NE(audit.entries(0).reason().find("REJECTED"), std::string::npos);
+  EXPECT_EQ(audit.entries(1).outcome(), "released");
+  EXPECT_EQ(audit.entries(1).who(), "plc");
+  EXPECT_EQ(audit.entries(1).job_id(), pass.job_id());
+  EXPECT_NE(audit.entries(1).peer().find("modbus"), std::string::npos);
+  EXPECT_TRUE(Result(pass.job_id()).job().released());
+
+  // An unknown job number is NOT FOUND; a finished job's cancel is acknowledged (idempotent).
+  EXPECT_EQ(p.Command(plc::kRelease, 0, 12345)[plc::kErrorCode], 4);
+  EXPECT_EQ(p.Command(plc::kCancel, 0, pass_number)[plc::kErrorCode], 0);
+
+  // Without the PLC's heartbeat, releases are refused (2) before the gate is asked.
+  p.StopHeartbeat();
+  ASSERT_TRUE(plc::WaitUntil([&] { return (p.Read().at(plc::kStatus) & plc::kStale) != 0; }));
+  EXPECT_EQ(p.Command(plc::kRelease, 0, pass_number)[plc::kErrorCode], 2);
+  EXPECT_EQ(link_->received_count(), 1u);
+  {
+    auto ctx = Ctx();
+    audit.Clear();
+    ASSERT_TRUE(releases_->ListAudit(ctx.get(), v1::ListAuditRequest(), &audit).ok());
+  }
+  ASSERT_EQ(audit.entries_size(), 3);  // that refusal is audited too
+  EXPECT_EQ(audit.entries(2).outcome(), "refused");
+  EXPECT_EQ(audit.entries(2).job_id(), pass.job_id());
+  EXPECT_NE(audit.entries(2).reason().find("heartbeat"), std::string::npos);
 }
 
 }  // namespace

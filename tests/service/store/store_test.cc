@@ -742,8 +742,8 @@ TEST_F(JobStore, KeepsEveryJobFromConcurrentWriters) {
 // --- What the cell PLC needs: job numbers and stored programs
 
 TEST_F(JobStore, NumbersJobsInCreationOrderAndFindsThemByNumber) {
-  const JobRecord a = store().CreateJob(MakeJob("a"), "p");
-  JobRecord b_in = MakeJob("b");
+  const JobRecord a = store().CreateJob(MakeJob("a", 100), "p");
+  JobRecord b_in = MakeJob("b", 200);
   b_in.plc_program = 7;
   const JobRecord b = store().CreateJob(b_in, "p");
   EXPECT_EQ(a.plc_number, 1u);

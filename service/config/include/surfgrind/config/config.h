@@ -53,6 +53,28 @@ struct Origins {
   bool operator==(const Origins&) const { return true; }
 };
 
+// One value of a Modbus register map ([[cell_link.blocks.fields]]); the strings are the names
+// drivers::modbus parses (register_map.h, codec.h).
+struct ModbusField {
+  // name: [a-z0-9_]+, unique over the map; x y z qw qx qy qz make a pose, fz (with fx, fy) a force
+  std::string name;
+  int offset = 0;                   // offset: registers from the block's start
+  std::string type = "float32";     // type: "int16", "uint16", "int32", "uint32" or "float32"
+  std::string word_order = "ABCD";  // word_order: "ABCD", "CDAB", "BADC" or "DCBA"
+  double scale = 1.0;               // scale: value = raw * scale; finite, non-zero
+  std::string unit;                 // unit: "mm" for x, y, z and "N" for the forces
+  bool operator==(const ModbusField&) const = default;
+};
+
+// One block of registers read in one request ([[cell_link.blocks]]).
+struct ModbusBlock {
+  int start_address = 0;             // start_address: 0-based, 0..65535
+  int count = 0;                     // count: registers, 1..125
+  std::string function = "holding";  // function: "holding" (FC3) or "input" (FC4)
+  std::vector<ModbusField> fields;   // [[cell_link.blocks.fields]]
+  bool operator==(const ModbusBlock&) const = default;
+};
+
 // The effective configuration. Keys are named [table] key, as in the file.
 struct DaemonConfig {
   // [server] the gRPC API.
@@ -110,10 +132,13 @@ struct DaemonConfig {
   int max_program_points = 1'000'000;  // max_program_points: points over all paths of a program
   int max_upload_mib = 512;            // max_upload_mib: all files uploaded with one job, together
 
-  // [cell_link] the CAN bus the cell sends measured poses, forces and its heartbeat on
-  // (docs/PROTOCOLS.md "# CAN"); live mode reads it. All keys need a restart.
+  // [cell_link] the bus the cell sends measured poses, forces (and, over CAN, its heartbeat) on;
+  // live mode reads it, health and /metrics show its state. The kind names the implementation
+  // (docs/PROTOCOLS.md "# CAN" and "# Modbus"); every key another kind uses must keep its
+  // default. All keys need a restart.
   std::string cell_link_kind;  // kind: "" (none: live mode unavailable), "cannelloni",
-                               // "socketcan" or "loopback" (in-process, for tests)
+                               // "socketcan", "loopback" (in-process, for tests), "replay" (a
+                               // candump -L log), "modbus-tcp" or "modbus-rtu"
   std::string cell_link_local_address = "0.0.0.0";  // local_address: cannelloni, where this end
                                                     // listens (numeric IPv4)
   int cell_link_local_port = 0;  // local_port: cannelloni, 0..65535; 0 = any free port (logged)
@@ -121,8 +146,49 @@ struct DaemonConfig {
                                          // datagrams from anyone else are dropped
   int cell_link_remote_port = 0;         // remote_port: cannelloni, the peer's port (1..65535)
   std::string cell_link_channel;  // channel: socketcan, the interface ("can0"); loopback, the bus
-  int64_t cell_link_base_id = 0x120;  // base_id: the first id of the block of 8 (a multiple of 8,
-                                      // base_id + 7 <= 0x7FF); 0x120 as FrameLayout's
+  int64_t cell_link_base_id = 0x120;  // base_id: the CAN kinds, the first id of the block of 8 (a
+                                      // multiple of 8, base_id + 7 <= 0x7FF); 0x120 as
+                                      // FrameLayout's
+  std::filesystem::path cell_link_file;  // file: replay, the candump -L log, played once in its
+                                         // recorded timing
+
+  // The Modbus kinds poll a register map (drivers::modbus::PollerConfig; the defaults are its).
+  std::string cell_link_host = "127.0.0.1";  // host: modbus-tcp, the device's IPv4 address
+  int cell_link_port = 502;                  // port: modbus-tcp, 1..65535
+  std::string cell_link_device;              // device: modbus-rtu, the serial line ("/dev/ttyUSB0")
+  int cell_link_baud = 115200;               // baud: modbus-rtu
+  std::string cell_link_parity = "N";        // parity: modbus-rtu, "N", "E" or "O"
+  int cell_link_data_bits = 8;               // data_bits: modbus-rtu, 5..8
+  int cell_link_stop_bits = 1;               // stop_bits: modbus-rtu, 1 or 2
+  bool cell_link_rs485 = false;              // rs485: modbus-rtu, switch the line to RS-485 mode
+  int cell_link_unit_id = 1;                 // unit_id: 0..255 over TCP, 1..247 over RTU
+  double cell_link_rate_hz = 100.0;          // rate_hz: poll cycles per second, (0, 250]
+  int cell_link_response_timeout_ms = 50;    // response_timeout_ms: per request (and connect)
+  int cell_link_byte_timeout_ms = 20;        // byte_timeout_ms: between bytes of a response
+  int cell_link_reconnect_min_ms = 50;       // reconnect_min_ms: the first retry's wait, doubled
+  int cell_link_reconnect_max_ms = 2000;     // reconnect_max_ms: ... up to this
+  int cell_link_stale_periods = 5;           // stale_periods: fault after this many periods
+                                             // without a successful cycle (1..1000)
+  std::string cell_link_pose_frame = "tool";  // pose_frame: "tool" or "flange", what the pose
+                                              // fields (x, y, z, qw, qx, qy, qz) describe
+  std::vector<ModbusBlock> cell_link_blocks;  // [[cell_link.blocks]]: the register map
+
+  // [modbus_server] the Modbus TCP handshake server for the cell PLC (docs/PROTOCOLS.md, "The
+  // handshake server"; drivers::modbus::HandshakeServerConfig, whose defaults these are). All
+  // keys need a restart.
+  bool modbus_server_enabled = false;  // enabled: serve the handshake map
+  // bind_address: numeric IPv4; beyond loopback only with server.allow_insecure_remote (Modbus
+  // has no authentication).
+  std::string modbus_server_bind_address = "127.0.0.1";
+  int modbus_server_port = 502;       // port: 0..65535 (502 needs CAP_NET_BIND_SERVICE; 0 any)
+  int modbus_server_max_clients = 8;  // max_clients: served at once, 1..64
+  std::string modbus_server_word_order = "ABCD";    // word_order: of 32-bit values: "ABCD",
+                                                    // "CDAB", "BADC" or "DCBA"
+  int modbus_server_heartbeat_period_ms = 100;      // heartbeat_period_ms: 10..10000
+  int modbus_server_plc_heartbeat_period_ms = 100;  // plc_heartbeat_period_ms: 10..10000
+  int modbus_server_plc_stale_periods = 3;          // plc_stale_periods: 1..100
+  int modbus_server_frame_timeout_ms = 500;         // frame_timeout_ms: 10..60000
+  int modbus_server_idle_timeout_ms = 60000;        // idle_timeout_ms: 0 (never) or 100..86400000
 
   // [calibration] how the measured tool pose maps to the contact frame (docs/NOTATION.md). A
   // transform is [x, y, z, qw, qx, qy, qz]: the position in mm and a unit quaternion. Identity
@@ -162,8 +228,11 @@ DaemonConfig LoadConfig(const std::filesystem::path& file);
 // server listeners do not collide; beyond loopback needs TLS and tokens unless
 // allow_insecure_remote; link = "directory" needs an existing release directory and "loopback"
 // none; named files (TLS, log file's folder) exist and are readable, TLS files look like PEM;
-// cell_link has the keys its kind needs and the others at their defaults; calibration sets only
-// the transforms of its mount.
+// cell_link has the keys its kind needs and the others at their defaults, and a Modbus kind's
+// register map passes drivers::modbus::PollerConfig::Validate (its errors name the key,
+// "cell_link.blocks[0].fields[2].offset"); modbus_server passes HandshakeServerConfig::Validate
+// and binds beyond loopback only with allow_insecure_remote; calibration sets only the
+// transforms of its mount.
 // Errors name the key via config.origins (the flag when one set it).
 void Validate(const DaemonConfig& config);
 
@@ -260,7 +329,7 @@ DaemonConfig Resolve(const Flags& flags);
 //   restart: every server.* key, tls.cert_file, tls.key_file, tls.client_ca_file,
 //            workers.threads, store.directory, log.file, metrics.listen, release.link,
 //            release.directory, limits.max_program_points, limits.max_upload_mib, every
-//            cell_link.* and calibration.* key
+//            cell_link.*, modbus_server.* and calibration.* key
 // (TLS files rewritten in place are not seen either: renewing a certificate needs a restart.)
 struct ReloadPlan {
   std::vector<std::string> applied;

@@ -137,6 +137,9 @@ class HandshakeHandler {
   virtual CommandResult Release(std::uint32_t job_id) = 0;
   virtual CommandResult Cancel(std::uint32_t job_id) = 0;
   virtual CommandResult ResetFault() = 0;
+  // A release the server refused itself (the PLC heartbeat was stale), so that the daemon can
+  // audit it as it audits every refusal. May throw (ignored).
+  virtual void ReleaseRefused(std::uint32_t /*job_id*/, const std::string& /*why*/) {}
 };
 
 struct HandshakeServerConfig {
