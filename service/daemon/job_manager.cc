@@ -656,7 +656,14 @@ v1::ListJobsResponse JobManager::List(const v1::ListJobsRequest& request) {
       std::lock_guard lock(live->mu);
       *out.add_jobs() = live->snapshot;
     } else {
-      *out.add_jobs() = SnapshotOf(r);
+      v1::JobSnapshot* s = out.add_jobs();
+      *s = SnapshotOf(r);
+      // Only a PASS can have been released: one indexed audit lookup for those alone.
+      if (r.state == store::JobState::kSucceeded && r.verdict == store::kVerdictPass) {
+        for (const store::AuditRecord& a : store_.ListAudit(r.id)) {
+          if (a.outcome == "released") s->set_released(true);
+        }
+      }
     }
   }
   out.set_next_page_token(next);

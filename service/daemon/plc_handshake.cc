@@ -105,13 +105,14 @@ mb::JobSnapshot PlcViewOf(const v1::JobSnapshot& s, double lower_mm, double uppe
 PlcHandshake::PlcHandshake(JobManager& jobs, mb::HandshakeServerConfig config, PlcHooks hooks)
     : jobs_(jobs),
       hooks_(std::move(hooks)),
-      peer_("modbus-tcp:" + config.bind_address + ":" + std::to_string(config.port)),
+      bind_address_(config.bind_address),
       server_(std::move(config), *this) {}
 
 PlcHandshake::~PlcHandshake() { Stop(); }
 
 void PlcHandshake::Start() {
   server_.Start();
+  peer_ = "modbus-tcp:" + bind_address_ + ":" + std::to_string(server_.port());
   stop_ = false;
   publisher_ = std::thread([this] { PublishLoop(); });
   spdlog::info("PLC handshake: Modbus TCP on port {}", server_.port());

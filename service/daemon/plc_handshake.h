@@ -71,7 +71,8 @@ class PlcHandshake final : public drivers::modbus::HandshakeHandler {
 
   JobManager& jobs_;
   const PlcHooks hooks_;
-  const std::string peer_;  // how the audit names the PLC
+  const std::string bind_address_;
+  std::string peer_;  // how the audit names the PLC: modbus-tcp:<address>:<port>, set by Start
   drivers::modbus::HandshakeServer server_;
 
   std::mutex mu_;      // guards shown_

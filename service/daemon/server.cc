@@ -1317,6 +1317,17 @@ void Daemon::Start() {
         // ReleaseJob audits and reports the unknown job.
       }
       d.ReleaseJob(audit);
+      // A program the PLC releases is about to run: follow it live, if the cell link can (the
+      // program before it has ended, so its record is stored first).
+      if (d.settings.poses && d.settings.forces && d.live) {
+        try {
+          if (d.live->State().running()) d.live->Stop();
+          d.live->Start(job_id);
+          spdlog::info("live mode: following job {}, released by the PLC", job_id);
+        } catch (const std::exception& e) {
+          spdlog::warn("live mode: cannot follow job {} released by the PLC: {}", job_id, e.what());
+        }
+      }
     };
     hooks.audit_refusal = [&d](const std::string& job_id, const std::string& who,
                                const std::string& peer, const std::string& reason) {
@@ -1395,7 +1406,7 @@ void Daemon::Shutdown() {
   if (d.server) {
     if (auto* health = d.server->GetHealthCheckService()) health->Shutdown();  // NOT_SERVING
   }
-  if (d.plc) d.plc->Stop();        // no PLC command starts from here on
+  if (d.plc) d.plc->Stop();  // no PLC command starts from here on
   if (d.live) {
     try {
       d.live->Stop();  // the as-ground record so far is stored

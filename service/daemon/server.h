@@ -80,7 +80,7 @@ class Daemon {
   // Opens the store, re-queues interrupted jobs, starts the workers and the server. Throws
   // surfgrind::Error (naming the store folder or the listen address) when it cannot.
   void Start();
-  int port() const;  // the bound port
+  int port() const;      // the bound port
   int plc_port() const;  // the PLC handshake server's port; 0 without one
   // Health NOT_SERVING, submissions refused (UNAVAILABLE), running jobs stopped at a contact
   // point and re-queued, watch streams finished, then the server stops (forcing what is left

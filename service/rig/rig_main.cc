@@ -1,11 +1,15 @@
-// `surfgrind-rig`: a simulated robot controller and force sensor for live mode. It plays a job's
-// program on a cannelloni (CAN over UDP) bus the way a cell would: the densified contact points
+// `surfgrind-rig`: a simulated robot controller and force sensor for live mode, and a simulated
+// cell PLC. It plays a job's program on a cannelloni (CAN over UDP) bus, or serves it as a Modbus
+// TCP robot controller that the daemon's `modbus-tcp` cell link polls (rig_modbus.h has the map),
+// the way a cell would: the densified contact points
 // in real time, sampled at the controller's rate (default 250 Hz), each sample the tool pose
 // (the inverse of the daemon's calibration) and the measured normal force (the planned force,
 // scaled, with Gaussian noise), and the cell's heartbeat every 100 ms. Dropouts, a transport
 // latency and a fault are injected on request: the heartbeat says fault, or the cell goes silent
 // (nothing reaches the bus: a pulled cable), from a sample on, for a while or to the end.
-// Frames: docs/PROTOCOLS.md "# CAN".
+// Frames: docs/PROTOCOLS.md "# CAN". As the PLC (--plc-server, rig_plc.h) it first validates a
+// stored PLC program over the daemon's Modbus handshake and releases it when it passed, and
+// plays the program only once it is released: a whole cell cycle on virtual buses.
 //
 // Timing (why real time): the daemon takes each sample's dwell from when it arrived, so the
 // program runs at its own speed whatever the rate; the rate only sets how often it is sampled.
@@ -25,6 +29,8 @@
 #include <vector>
 
 #include "live/live_simulation.h"
+#include "rig/rig_modbus.h"
+#include "rig/rig_plc.h"
 #include "surfgrind/drivers/can/can_link.h"
 #include "surfgrind/drivers/can/cannelloni_bus.h"
 #include "surfgrind/drivers/can/frames.h"
@@ -42,6 +48,12 @@ using Clock = std::chrono::steady_clock;
 
 struct Options {
   std::string job_file;
+  std::string bus = "cannelloni";  // or "modbus"
+  std::string modbus_listen = "127.0.0.1:0";
+  bool print_daemon_config = false;
+  std::string plc_server;  // HOST:PORT of the daemon's handshake server; empty: no PLC
+  uint32_t plc_program = 0;
+  bool plc_no_release = false;
   std::string local_address = "127.0.0.1";
   int local_port = 0;
   std::string remote;  // HOST:PORT
@@ -121,8 +133,9 @@ struct Stats {
 
 class Rig {
  public:
-  Rig(const Options& o, std::unique_ptr<can::CanBus> bus)
-      : o_(o), bus_(std::move(bus)), rng_(o.seed) {
+  // One of `bus` (CAN frames) and `modbus` (the robot controller's registers) is set.
+  Rig(const Options& o, std::unique_ptr<can::CanBus> bus, rig::ModbusRobotServer* modbus = nullptr)
+      : o_(o), bus_(std::move(bus)), modbus_(modbus), rng_(o.seed) {
     layout_.base_id = o.base_id;
     layout_.Validate();
   }
@@ -140,7 +153,15 @@ class Rig {
       return start + std::chrono::duration_cast<Clock::duration>(
                          std::chrono::duration<double>(t_s + o_.latency_ms / 1000.0));
     };
-    // The lead-in: the cell says it is there before the program starts.
+    // The lead-in: the cell says it is there before the program starts. A polled controller
+    // always has a pose: the robot holds at the first point, the wheel not yet pressed (0 N).
+    if (modbus_ && !points.empty()) {
+      Eigen::Isometry3d X_WC = Eigen::Isometry3d::Identity();
+      X_WC.linear() = points[0].q_WC.toRotationMatrix();
+      X_WC.translation() = points[0].p_WC;
+      const Eigen::Isometry3d X_BT = live::ToolPoseFor(cal, X_WC);
+      modbus_->Publish(X_BT.translation(), Eigen::Quaterniond(X_BT.rotation()), 0.0);
+    }
     next_heartbeat_ = Clock::now();
     while (Clock::now() < start) {
       Heartbeat(can::CellStatus::kOk);
@@ -159,6 +180,7 @@ class Rig {
                          (o_.fault_ms <= 0 || t_s < fault_start_s + o_.fault_ms / 1000.0);
       const bool silent = fault && o_.fault_kind == "silence";
       std::this_thread::sleep_until(at(t_s));
+      if (modbus_) modbus_->SetMute(silent);
       Heartbeat(fault && !silent ? can::CellStatus::kFault : can::CellStatus::kOk, !silent);
       ++stats_.samples;
       // A lost sample still takes its counters, as a frame lost on the bus would.
@@ -174,6 +196,13 @@ class Rig {
         X_WC.linear() = cp.q_WC.toRotationMatrix();
         X_WC.translation() = cp.p_WC;
         const Eigen::Isometry3d X_BT = live::ToolPoseFor(cal, X_WC);
+        if (modbus_) {
+          // The registers of one sample change together; the poll after it reads them.
+          modbus_->Publish(X_BT.translation(), Eigen::Quaterniond(X_BT.rotation()), measured_n);
+          ++stats_.sent;
+          if (t_s >= t_end) break;
+          continue;
+        }
         can::PoseMessage pose;
         pose.counter = pose_counter;
         pose.frame = drivers::PoseFrame::kTool;
@@ -199,6 +228,7 @@ class Rig {
  private:
   // Sends the heartbeat when it is due (a silent cell's is lost: it takes its counter).
   void Heartbeat(can::CellStatus status, bool send = true) {
+    if (modbus_) return;  // a polled controller has no heartbeat frame: staleness is the poll's
     if (Clock::now() < next_heartbeat_) return;
     next_heartbeat_ += std::chrono::milliseconds(100);
     can::HeartbeatMessage hb;
@@ -225,6 +255,7 @@ class Rig {
 
   const Options& o_;
   std::unique_ptr<can::CanBus> bus_;
+  rig::ModbusRobotServer* modbus_;
   can::FrameLayout layout_;
   std::mt19937_64 rng_;
   Stats stats_;
@@ -237,13 +268,30 @@ class Rig {
 int main(int argc, char** argv) {
   CLI::App app{
       "surfgrind-rig: a simulated robot controller and force sensor; plays a job's program on a "
-      "cannelloni (CAN over UDP) bus to surfgrindd's cell link"};
+      "cannelloni (CAN over UDP) bus or as a Modbus TCP robot controller to surfgrindd's cell "
+      "link, and as the cell PLC validates and releases it first"};
   Options o;
   app.add_option("--job", o.job_file, "the job file whose program is played")
-      ->required()
       ->check(CLI::ExistingFile);
-  app.add_option("--remote", o.remote, "the daemon's cell link, HOST:PORT (numeric IPv4)")
-      ->required();
+  app.add_option("--bus", o.bus,
+                 "cannelloni (CAN over UDP to --remote) or modbus (serve the robot controller's "
+                 "registers on --modbus-listen for a modbus-tcp cell link)")
+      ->check(CLI::IsMember({"cannelloni", "modbus"}))
+      ->capture_default_str();
+  app.add_option("--remote", o.remote, "cannelloni: the daemon's cell link, HOST:PORT (IPv4)");
+  app.add_option("--modbus-listen", o.modbus_listen,
+                 "modbus: where the robot controller listens, HOST:PORT (port 0: any free one, "
+                 "printed)")
+      ->capture_default_str();
+  app.add_flag("--print-daemon-config", o.print_daemon_config,
+               "modbus: print the daemon's [cell_link] for this rig's map, and exit");
+  app.add_option("--plc-server", o.plc_server,
+                 "act as the cell PLC first: the daemon's Modbus handshake server, HOST:PORT");
+  app.add_option("--plc-program", o.plc_program,
+                 "the stored PLC program to validate (surfgrind plc put N ...)")
+      ->check(CLI::Range(1u, 4294967295u));
+  app.add_flag("--plc-no-release", o.plc_no_release,
+               "validate only: do not release, and do not play");
   app.add_option("--local-address", o.local_address, "where the rig's end listens (IPv4)")
       ->capture_default_str();
   app.add_option("--local-port", o.local_port,
@@ -289,6 +337,87 @@ int main(int argc, char** argv) {
     return code == 0 ? service::kExitOk : service::kExitUsage;
   }
   try {
+    const bool modbus = o.bus == "modbus";
+    auto split = [](const std::string& text, const char* flag, int min_port) {
+      const size_t c = text.rfind(':');
+      int port = -1;
+      try {
+        size_t used = 0;
+        if (c != std::string::npos) port = std::stoi(text.substr(c + 1), &used);
+        if (c == std::string::npos || used != text.size() - c - 1) port = -1;
+      } catch (const std::exception&) {
+        port = -1;
+      }
+      if (port < min_port || port > 65535) {
+        throw Error(ErrorCode::kInvalidArgument, flag,
+                    "must be HOST:PORT with a port " + std::to_string(min_port) + "..65535, got '" +
+                        text + "'");
+      }
+      return std::make_pair(text.substr(0, c), port);
+    };
+    if (o.print_daemon_config) {
+      const auto [host, port] = split(o.modbus_listen, "--modbus-listen", 1);
+      std::cout << rig::ModbusCellLinkToml(host, port, o.rate_hz);
+      return service::kExitOk;
+    }
+    if (!o.plc_server.empty()) {
+      if (o.plc_program == 0) {
+        throw Error(ErrorCode::kInvalidArgument, "--plc-program", "is required with --plc-server");
+      }
+      rig::PlcOptions plc;
+      plc.server = o.plc_server;
+      plc.program = o.plc_program;
+      plc.release = !o.plc_no_release;
+      plc.quiet = o.quiet;
+      const rig::PlcOutcome r = rig::RunPlcHandshake(plc);
+      if (r.error_code != 0) {
+        std::cerr << "surfgrind-rig: PLC: " << r.error << "\n";
+        return r.error_code == 4 ? service::kExitNotFound : service::kExitFailedPrecondition;
+      }
+      if (r.verdict != 1) {
+        if (!o.quiet) std::printf("surfgrind-rig: PLC: not released: the verdict is not PASS\n");
+        return r.job_state == 5 ? service::kExitRejected : service::kExitJobFailed;
+      }
+      if (o.plc_no_release) return service::kExitOk;
+    }
+    if (o.job_file.empty()) {
+      if (!o.plc_server.empty()) return service::kExitOk;  // the PLC's part alone
+      throw Error(ErrorCode::kInvalidArgument, "--job", "is required to play a program");
+    }
+    if (modbus && o.fault_kind == "heartbeat" && o.fault_at >= 0) {
+      throw Error(ErrorCode::kInvalidArgument, "--fault-kind",
+                  "heartbeat is a CAN frame; a Modbus robot controller can only go silent "
+                  "(--fault-kind silence)");
+    }
+    const live::CellCalibration cal = CalibrationOf(o);
+    const std::vector<sim::ContactPoint> points = ContactPointsOf(o.job_file);
+    double duration_s = 0;
+    for (const sim::ContactPoint& cp : points) duration_s += cp.dwell_s;
+    if (modbus) {
+      const auto [host, port] = split(o.modbus_listen, "--modbus-listen", 0);
+      rig::ModbusRobotServer server(host, port);
+      if (!o.quiet) {
+        std::printf("surfgrind-rig: Modbus robot controller on port %d\n", server.port());
+        std::printf("surfgrind-rig: playing %zu contact points (%.3f s) at %g Hz on modbus-tcp\n",
+                    points.size(), duration_s, o.rate_hz);
+        std::fflush(stdout);
+      }
+      Rig rig(o, nullptr, &server);
+      const Stats s = rig.Play(points, cal);
+      if (!o.quiet) {
+        std::printf(
+            "surfgrind-rig: done: %llu samples, %llu sent, %llu dropped, %llu polls, "
+            "%llu silenced\n",
+            static_cast<unsigned long long>(s.samples), static_cast<unsigned long long>(s.sent),
+            static_cast<unsigned long long>(s.dropped),
+            static_cast<unsigned long long>(server.requests()),
+            static_cast<unsigned long long>(s.silenced));
+      }
+      return service::kExitOk;
+    }
+    if (o.remote.empty()) {
+      throw Error(ErrorCode::kInvalidArgument, "--remote", "is required with --bus cannelloni");
+    }
     const size_t colon = o.remote.rfind(':');
     if (colon == std::string::npos) {
       throw Error(ErrorCode::kInvalidArgument, "--remote", "must be HOST:PORT, got " + o.remote);
@@ -306,10 +435,6 @@ int main(int argc, char** argv) {
       throw Error(ErrorCode::kInvalidArgument, "--remote",
                   "has no port 1..65535 after the colon: " + o.remote);
     }
-    const live::CellCalibration cal = CalibrationOf(o);
-    const std::vector<sim::ContactPoint> points = ContactPointsOf(o.job_file);
-    double duration_s = 0;
-    for (const sim::ContactPoint& cp : points) duration_s += cp.dwell_s;
     std::unique_ptr<can::CanBus> udp = can::MakeCanBus(bus);
     const std::string name = udp->name();
     if (!o.quiet) {

@@ -55,3 +55,11 @@ add_test(NAME plc_handshake_end_to_end
          COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/plc_handshake_test.py
                  --daemon $<TARGET_FILE:surfgrindd> --source ${PROJECT_SOURCE_DIR})
 set_tests_properties(plc_handshake_end_to_end PROPERTIES TIMEOUT 300)
+
+# A whole cell on virtual buses: surfgrind-rig as the PLC (Modbus handshake) releasing a program
+# and playing it over cannelloni, and as a Modbus TCP robot controller polled by the daemon.
+add_test(NAME rig_cell_end_to_end
+         COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/rig_cell_test.py
+                 --daemon $<TARGET_FILE:surfgrindd> --rig $<TARGET_FILE:surfgrind-rig>
+                 --source ${PROJECT_SOURCE_DIR})
+set_tests_properties(rig_cell_end_to_end PROPERTIES TIMEOUT 300)

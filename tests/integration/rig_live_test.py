@@ -116,7 +116,7 @@ class RigLiveTest(unittest.TestCase):
                             final.samples_dropped, [a.kind for a in final.alerts],
                             rig_out.strip().splitlines()[-1]))
         self.assertFalse(final.running)
-        self.assertIn("0 dropped", rig_out)
+        self.assertRegex(rig_out, r"\b0 dropped", "expected the rig to drop no sample")
         # 3 s at 250 Hz is 751 samples; a busy daemon coalesces some (it steps on the newest
         # pose, with the time since the last one), so only a floor is checked.
         self.assertGreater(final.updates, 100, rig_out)
