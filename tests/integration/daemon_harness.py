@@ -10,6 +10,7 @@ import argparse
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -87,6 +88,17 @@ def submit_request(job, cell_name=None, idempotency_key=""):
     else:
         req.cell_name = cell_name
     return req
+
+
+def free_port(kind=socket.SOCK_DGRAM, avoid=()):
+    """A UDP (or, with socket.SOCK_STREAM, TCP) port on 127.0.0.1 that was free a moment ago
+    (bound to port 0, then closed), not one of `avoid`."""
+    while True:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in avoid:
+            return port
 
 
 def bearer(token):

@@ -28,7 +28,6 @@ import argparse
 import json
 import math
 import os
-import socket
 import struct
 import subprocess
 import sys
@@ -41,16 +40,6 @@ import daemon_harness as h
 RIG = None
 RATE_HZ = 250
 LEAD_IN_MS = 300  # the rig's default
-
-
-def free_udp_port(avoid=()):
-    """A UDP port on 127.0.0.1 that was free a moment ago (bound to port 0, then closed)."""
-    while True:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port not in avoid:
-            return port
 
 
 def read_json(path):
@@ -137,8 +126,8 @@ class Cell:
         self.test = test
         self.root = root
         os.makedirs(root, exist_ok=True)
-        self.daemon_port = free_udp_port()
-        self.rig_port = free_udp_port(avoid=(self.daemon_port,))
+        self.daemon_port = h.free_port()
+        self.rig_port = h.free_port(avoid=(self.daemon_port,))
         self.store_dir = os.path.join(root, "store")
         self.config = h.write_config(os.path.join(root, "surfgrindd.toml"), tokens=[], extra=(
             "[cell_link]\n"

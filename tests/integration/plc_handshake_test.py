@@ -18,7 +18,6 @@ import struct
 import threading
 import time
 import unittest
-import urllib.request
 
 from pymodbus.client import ModbusTcpClient
 

@@ -27,12 +27,6 @@ import daemon_harness as h
 RIG = None
 
 
-def free_port(kind):
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class RigCell(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
@@ -75,9 +69,8 @@ class RigCell(unittest.TestCase):
                       "expected a force alert: 10 % is beyond the 5 % band")
 
     def test_rig_as_the_plc_releases_and_the_daemon_follows_the_play_by_itself(self):
-        daemon_udp, rig_udp = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
-        while rig_udp == daemon_udp:
-            rig_udp = free_port(socket.SOCK_DGRAM)
+        daemon_udp = h.free_port()
+        rig_udp = h.free_port(avoid=(daemon_udp,))
         d = self.start_daemon("plc", (
             "[cell_link]\n" 'kind = "cannelloni"\n' 'local_address = "127.0.0.1"\n'
             "local_port = %d\n" 'remote_address = "127.0.0.1"\n' "remote_port = %d\n\n"
@@ -117,7 +110,7 @@ class RigCell(unittest.TestCase):
             d.terminate()
 
     def test_rig_as_a_modbus_robot_controller_drives_live_mode(self):
-        port = free_port(socket.SOCK_STREAM)
+        port = h.free_port(socket.SOCK_STREAM)
         printed = subprocess.run([RIG, "--print-daemon-config", "--modbus-listen",
                                   "127.0.0.1:%d" % port], capture_output=True, text=True,
                                  timeout=30)

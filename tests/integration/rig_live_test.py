@@ -13,7 +13,6 @@ The control run at the planned force gives 1.0 and no force alert.
 Run: rig_live_test.py --daemon build/.../surfgrindd --rig build/.../surfgrind-rig --source REPO"""
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -23,13 +22,6 @@ import unittest
 import daemon_harness as h
 
 RIG = None
-
-
-def free_udp_port():
-    """A UDP port on 127.0.0.1 that was free a moment ago (bound to port 0, then closed)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class RigLiveTest(unittest.TestCase):
@@ -53,9 +45,8 @@ class RigLiveTest(unittest.TestCase):
     def run_pass(self, name, force_scale):
         """A fresh daemon and rig; returns (the job's result, the final live state, the streamed
         states, the rig's output)."""
-        daemon_port, rig_port = free_udp_port(), free_udp_port()
-        while rig_port == daemon_port:
-            rig_port = free_udp_port()
+        daemon_port = h.free_port()
+        rig_port = h.free_port(avoid=(daemon_port,))
         root = os.path.join(self.tmp.name, name)
         os.makedirs(root)
         config = h.write_config(os.path.join(root, "surfgrindd.toml"), tokens=[], extra=(
