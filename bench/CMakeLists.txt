@@ -12,3 +12,12 @@ target_link_libraries(process_bench PRIVATE surfgrind::sim_core benchmark::bench
 add_executable(service_bench service_bench.cc)
 target_link_libraries(service_bench PRIVATE surfgrind::daemon benchmark::benchmark surfgrind_warnings)
 target_compile_definitions(service_bench PRIVATE SURFGRIND_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+
+# The cell link (issue 5): CAN frame-to-state latency, the 250 Hz Modbus poll against a real
+# libmodbus server (the tests' one, tests/drivers/modbus/modbus_test_support.h), live updates.
+add_executable(cell_link_bench cell_link_bench.cc)
+target_link_libraries(cell_link_bench PRIVATE surfgrind::live surfgrind::drivers_can
+                                              surfgrind::drivers_modbus PkgConfig::MODBUS
+                                              spdlog::spdlog benchmark::benchmark surfgrind_warnings)
+target_include_directories(cell_link_bench PRIVATE ${PROJECT_SOURCE_DIR}/tests)
+target_compile_definitions(cell_link_bench PRIVATE SURFGRIND_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
