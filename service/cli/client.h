@@ -52,6 +52,7 @@ class Client {
   v1::ErrorQueryService::Stub& queries() const { return *queries_; }
   v1::ReleaseService::Stub& releases() const { return *releases_; }
   v1::PlcProgramService::Stub& plc_programs() const { return *plc_programs_; }
+  v1::LiveService::Stub& live() const { return *live_; }
   const ConnectionOptions& options() const { return options_; }
 
  private:
@@ -63,6 +64,7 @@ class Client {
   std::unique_ptr<v1::ErrorQueryService::Stub> queries_;
   std::unique_ptr<v1::ReleaseService::Stub> releases_;
   std::unique_ptr<v1::PlcProgramService::Stub> plc_programs_;
+  std::unique_ptr<v1::LiveService::Stub> live_;
 };
 
 // gRPC's name of a status code ("FAILED_PRECONDITION").

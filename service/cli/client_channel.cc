@@ -77,6 +77,7 @@ Client::Client(const ConnectionOptions& options) : options_(options) {
   workpieces_ = v1::WorkpieceService::NewStub(channel_);
   cells_ = v1::CellService::NewStub(channel_);
   plc_programs_ = v1::PlcProgramService::NewStub(channel_);
+  live_ = v1::LiveService::NewStub(channel_);
   jobs_ = v1::JobService::NewStub(channel_);
   queries_ = v1::ErrorQueryService::NewStub(channel_);
   releases_ = v1::ReleaseService::NewStub(channel_);

@@ -870,6 +870,82 @@ int RunPlc(const Client& client, const ClientOptions& o, const CLI::App& plc) {
   return service::kExitOk;
 }
 
+// One line of live mode's state, for people.
+std::string LiveLine(const v1::LiveState& s) {
+  char line[512];
+  std::snprintf(line, sizeof line,
+                "%s %s  updates %llu (%llu dropped)  force %.2f N / plan %.2f N  pose off %.3f mm "
+                "%.2f deg  removed %.3f mm^3  error [%.4f, %.4f] mm  alerts %d",
+                s.job_id().empty() ? "(none)" : s.job_id().c_str(),
+                s.running() ? "running" : "stopped", static_cast<unsigned long long>(s.updates()),
+                static_cast<unsigned long long>(s.samples_dropped()), s.measured_force_n(),
+                s.planned_force_n(), s.pose_deviation_mm(), s.pose_deviation_deg(),
+                s.removed_volume_mm3(), s.error().min_mm(), s.error().max_mm(), s.alerts_size());
+  return line;
+}
+
+void PrintLive(const v1::LiveState& s, bool json) {
+  if (json) {
+    std::fputs(JsonLine(s).c_str(), stdout);
+    return;
+  }
+  std::printf("%s\n", LiveLine(s).c_str());
+  if (!s.pose_source().empty() || !s.force_source().empty()) {
+    std::printf("  sources: pose %s, force %s\n", s.pose_source().c_str(),
+                s.force_source().c_str());
+  }
+  for (const v1::LiveAlert& a : s.alerts()) {
+    std::printf("  alert %-8s at update %llu: %s\n", a.kind().c_str(),
+                static_cast<unsigned long long>(a.update()), a.what().c_str());
+  }
+}
+
+int RunLive(const Client& client, const ClientOptions& o, const CLI::App& live) {
+  const bool json = o.connection.json;
+  if (live.got_subcommand("start")) {
+    v1::StartLiveRequest request;
+    request.set_job_id(o.job_id);
+    PrintLive(client.Unary<v1::LiveState>("StartLive",
+                                          [&](auto* ctx, auto* resp) {
+                                            return client.live().StartLive(ctx, request, resp);
+                                          }),
+              json);
+    return service::kExitOk;
+  }
+  if (live.got_subcommand("stop")) {
+    PrintLive(client.Unary<v1::LiveState>("StopLive",
+                                          [&](auto* ctx, auto* resp) {
+                                            return client.live().StopLive(
+                                                ctx, v1::StopLiveRequest(), resp);
+                                          }),
+              json);
+    return service::kExitOk;
+  }
+  // watch: the stream ends when live mode stops.
+  grpc::ClientContext context;
+  client.Prepare(context, true);
+  v1::WatchCellRequest request;
+  request.set_min_interval_ms(o.interval_ms);
+  auto reader = client.live().WatchCell(&context, request);
+  v1::LiveState state, last;
+  size_t alerts = 0;
+  while (reader->Read(&state)) {
+    last = state;
+    if (json) {
+      std::fputs(JsonLine(state).c_str(), stdout);
+    } else {
+      std::printf("%s\n", LiveLine(state).c_str());
+      for (; alerts < static_cast<size_t>(state.alerts_size()); ++alerts) {
+        const v1::LiveAlert& a = state.alerts(static_cast<int>(alerts));
+        std::printf("  alert %s: %s\n", a.kind().c_str(), a.what().c_str());
+      }
+    }
+    std::fflush(stdout);
+  }
+  client.Check(reader->Finish(), "WatchCell");
+  return service::kExitOk;
+}
+
 void PrintWorkpiece(const v1::WorkpieceInfo& w) {
   std::printf("workpiece %s\n", w.workpiece_id().c_str());
   std::printf("  name       %s\n", w.name().c_str());
@@ -1092,11 +1168,25 @@ void AddClientCommands(CLI::App& app, ClientOptions& o) {
   pdel->add_option("number", o.number, "The program's number")->required();
   AddConnectionOptions(pdel, c);
   AddConnectionOptions(plc->add_subcommand("list", "Every stored PLC program"), c);
+
+  CLI::App* live = app.add_subcommand(
+      "live", "Live mode: follow a released job from the cell link's measured poses and forces");
+  live->require_subcommand(1);
+  AddConnectionOptions(live, c);
+  CLI::App* lstart = live->add_subcommand("start", "Start following a released PASS job");
+  lstart->add_option("job_id", o.job_id, "The job (j-...)")->required();
+  AddConnectionOptions(lstart, c);
+  AddConnectionOptions(
+      live->add_subcommand("stop", "Stop following; the as-ground record is stored by the job"), c);
+  CLI::App* lwatch = live->add_subcommand(
+      "watch", "Stream the live prediction, force and pose deviation until live mode stops");
+  lwatch->add_option("--interval-ms", o.interval_ms, "At most one state per this many ms (>= 10)");
+  AddConnectionOptions(lwatch, c);
 }
 
 bool RunClientCommand(const CLI::App& app, const ClientOptions& o, int* exit_code) {
   static const char* kCommands[] = {"submit", "watch", "result",     "query", "release",
-                                    "jobs",   "cells", "workpieces", "plc"};
+                                    "jobs",   "cells", "workpieces", "plc",   "live"};
   const char* command = nullptr;
   for (const char* name : kCommands) {
     if (app.got_subcommand(name)) command = name;
@@ -1121,6 +1211,8 @@ bool RunClientCommand(const CLI::App& app, const ClientOptions& o, int* exit_cod
     *exit_code = RunCells(client, o, sub);
   } else if (c == "plc") {
     *exit_code = RunPlc(client, o, sub);
+  } else if (c == "live") {
+    *exit_code = RunLive(client, o, sub);
   } else {
     *exit_code = RunWorkpieces(client, o, sub);
   }

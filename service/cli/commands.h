@@ -76,7 +76,8 @@ struct ClientOptions {
   uint32_t number = 0;
 };
 
-// `surfgrind submit|watch|result|query|release|jobs|cells|workpieces|plc`: the daemon's client.
+// `surfgrind submit|watch|result|query|release|jobs|cells|workpieces|plc|live`: the daemon's
+// client.
 void AddClientCommands(CLI::App& app, ClientOptions& options);
 // Runs the client subcommand that `app` parsed and sets *exit_code; false if none was parsed.
 bool RunClientCommand(const CLI::App& app, const ClientOptions& options, int* exit_code);

@@ -63,3 +63,9 @@ add_test(NAME rig_cell_end_to_end
                  --daemon $<TARGET_FILE:surfgrindd> --rig $<TARGET_FILE:surfgrind-rig>
                  --source ${PROJECT_SOURCE_DIR})
 set_tests_properties(rig_cell_end_to_end PROPERTIES TIMEOUT 300)
+
+# The README's cell cycle, examples/cell_cycle.sh, as a user runs it.
+add_test(NAME example_cell_cycle
+         COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/example_cell_cycle_test.sh ${PROJECT_SOURCE_DIR}
+                 ${PROJECT_BINARY_DIR})
+set_tests_properties(example_cell_cycle PROPERTIES TIMEOUT 180)
