@@ -84,6 +84,7 @@ const std::vector<TableSpec>& Tables() {
         "reconnect_min_ms",
         "reconnect_max_ms",
         "stale_periods",
+        "realtime_priority",
         "pose_frame",
         "blocks"}},
       {"modbus_server",
@@ -726,6 +727,8 @@ void CheckCellLink(const DaemonConfig& c) {
   unused(c.cell_link_reconnect_max_ms != d.cell_link_reconnect_max_ms,
          "cell_link.reconnect_max_ms");
   unused(c.cell_link_stale_periods != d.cell_link_stale_periods, "cell_link.stale_periods");
+  unused(c.cell_link_realtime_priority != d.cell_link_realtime_priority,
+         "cell_link.realtime_priority");
   unused(c.cell_link_pose_frame != d.cell_link_pose_frame, "cell_link.pose_frame");
   unused(c.cell_link_blocks != d.cell_link_blocks, "cell_link.blocks");
 }
@@ -923,6 +926,7 @@ DaemonConfig ParseConfig(std::string_view toml_text, const std::string& source_n
   r.Int(t, "cell_link", "reconnect_min_ms", kDriverInt, c.cell_link_reconnect_min_ms);
   r.Int(t, "cell_link", "reconnect_max_ms", kDriverInt, c.cell_link_reconnect_max_ms);
   r.Int(t, "cell_link", "stale_periods", kDriverInt, c.cell_link_stale_periods);
+  r.Int(t, "cell_link", "realtime_priority", kDriverInt, c.cell_link_realtime_priority);
   r.String(t, "cell_link", "pose_frame", c.cell_link_pose_frame);
   if (t != nullptr && t->get("blocks") != nullptr) {
     c.cell_link_blocks = r.Blocks(*t->get("blocks"), "cell_link.blocks");
@@ -1211,6 +1215,7 @@ std::string ToToml(const DaemonConfig& c, bool redact_tokens) {
   line("cell_link.reconnect_min_ms", num(c.cell_link_reconnect_min_ms));
   line("cell_link.reconnect_max_ms", num(c.cell_link_reconnect_max_ms));
   line("cell_link.stale_periods", num(c.cell_link_stale_periods));
+  line("cell_link.realtime_priority", num(c.cell_link_realtime_priority));
   line("cell_link.pose_frame", str(c.cell_link_pose_frame));
   for (const ModbusBlock& b : c.cell_link_blocks) {
     out << "\n[[cell_link.blocks]]\n"

@@ -107,6 +107,7 @@ mb::PollerConfig ModbusPollerConfigOf(const DaemonConfig& c) {
   p.reconnect_min = milliseconds(c.cell_link_reconnect_min_ms);
   p.reconnect_max = milliseconds(c.cell_link_reconnect_max_ms);
   p.stale_periods = c.cell_link_stale_periods;
+  p.realtime_priority = c.cell_link_realtime_priority;
   if (c.cell_link_pose_frame == "tool") {
     p.pose_frame = drivers::PoseFrame::kTool;
   } else if (c.cell_link_pose_frame == "flange") {

@@ -80,6 +80,7 @@ const std::vector<KeyRule>& Rules() {
       Member<&DaemonConfig::cell_link_reconnect_min_ms>("cell_link.reconnect_min_ms", false),
       Member<&DaemonConfig::cell_link_reconnect_max_ms>("cell_link.reconnect_max_ms", false),
       Member<&DaemonConfig::cell_link_stale_periods>("cell_link.stale_periods", false),
+      Member<&DaemonConfig::cell_link_realtime_priority>("cell_link.realtime_priority", false),
       Member<&DaemonConfig::cell_link_pose_frame>("cell_link.pose_frame", false),
       Member<&DaemonConfig::cell_link_blocks>("cell_link.blocks", false),
       // The PLC's handshake server is opened at start.

@@ -430,20 +430,17 @@ class LiveFaultsTest(unittest.TestCase):
         self.assertLessEqual(final.updates + final.samples_dropped, n)
         self.assertGreaterEqual(final.updates + final.samples_dropped, n - 10)
         self.assertLessEqual(final.updates, n - s["dropped"])
-        # What samples_dropped counts: the rig's drops (binomial(n, p)), plus the frame after
-        # each run of drops, which the CAN decoder drops for its counter jump (docs/PROTOCOLS.md,
-        # "Counter and CRC"; at most one per drop, p (1 - p) per sample), plus the samples a busy
-        # daemon skipped (it steps on the newest pose: at most 5 % of n allowed here).
+        # What samples_dropped counts: the rig's drops (binomial(n, p)); the CAN decoder takes
+        # the frame after a run of drops shorter than its max_counter_step (docs/PROTOCOLS.md,
+        # "Counter and CRC"; a run of 15 at p = 0.1 has odds 1e-15), so nothing more; plus the
+        # samples a busy daemon skipped (it steps on the newest pose: at most 5 % of n here).
         busy = 0.05 * n
         self.assertGreaterEqual(final.samples_dropped, s["dropped"] - 10)
-        self.assertLessEqual(final.samples_dropped, 2 * s["dropped"] + busy)
-        # The same from the rate alone: 4 sigma of binomial(n, p) below, and of the loss per
-        # sample p (2 - p) above (its neighbours are correlated: sigma doubled).
-        lo = n * p - 4 * math.sqrt(n * p * (1 - p)) - 10
-        q = p * (2 - p)
-        hi = n * q + 8 * math.sqrt(n * q * (1 - q)) + busy
-        self.assertGreaterEqual(final.samples_dropped, lo)
-        self.assertLessEqual(final.samples_dropped, hi)
+        self.assertLessEqual(final.samples_dropped, s["dropped"] + busy)
+        # The same from the rate alone: 4 sigma of binomial(n, p) either side.
+        sigma = math.sqrt(n * p * (1 - p))
+        self.assertGreaterEqual(final.samples_dropped, n * p - 4 * sigma - 10)
+        self.assertLessEqual(final.samples_dropped, n * p + 4 * sigma + busy)
         # A dropped sample's dwell goes to the next one: the removal stays the job's.
         ratio = final.removed_volume_mm3 / cell.result.removed_volume_mm3
         self.assertAlmostEqual(ratio, 1.0, delta=0.04)

@@ -5,6 +5,7 @@
 #include <netinet/in.h>
 #include <poll.h>
 #include <sys/socket.h>
+#include <sys/uio.h>
 #include <unistd.h>
 
 #include <spdlog/spdlog.h>
@@ -13,6 +14,7 @@
 #include <array>
 #include <cerrno>
 #include <cstring>
+#include <ctime>
 #include <string>
 #include <utility>
 
@@ -170,6 +172,14 @@ CannelloniBus::CannelloniBus(const CanBusConfig& config) : config_(config) {
   socklen_t addr_len = sizeof addr;
   getsockname(fd_, reinterpret_cast<sockaddr*>(&addr), &addr_len);
   local_port_ = ntohs(addr.sin_port);
+  // The kernel's receive time of each datagram (CLOCK_REALTIME, ns), as an SCM_TIMESTAMPNS cmsg:
+  // a reader that wakes late must not make the frames look late. Without it every datagram is
+  // stamped when read, and counted in no_kernel_timestamp.
+  const int on = 1;
+  if (setsockopt(fd_, SOL_SOCKET, SO_TIMESTAMPNS, &on, sizeof on) != 0) {
+    spdlog::warn("cannelloni {}: {}; frames are stamped when read",
+                 Endpoint(config.local_address, local_port_), Errno("setsockopt(SO_TIMESTAMPNS)"));
+  }
   filters_ = config.filters;
   if (config.flush_timeout.count() > 0) {
     flusher_ = std::jthread([this](std::stop_token stop) { FlusherLoop(std::move(stop)); });
@@ -263,7 +273,8 @@ void CannelloniBus::FlusherLoop(std::stop_token stop) {
   }
 }
 
-void CannelloniBus::TakeDatagram(std::span<const std::uint8_t> bytes) {
+void CannelloniBus::TakeDatagram(std::span<const std::uint8_t> bytes,
+                                 std::optional<std::chrono::nanoseconds> kernel_time) {
   CannelloniPacket packet;
   try {
     packet = DecodeCannelloniPacket(bytes);
@@ -273,9 +284,11 @@ void CannelloniBus::TakeDatagram(std::span<const std::uint8_t> bytes) {
     spdlog::warn("{}: {}", name(), e.what());
     return;
   }
-  const std::chrono::nanoseconds now = Now();
+  if (!kernel_time) ++counters_.no_kernel_timestamp;
+  // All frames of a datagram arrived together, so they share its stamp.
+  const std::chrono::nanoseconds stamp = kernel_time ? *kernel_time : Now();
   for (CanFrame& frame : packet.frames) {
-    frame.timestamp = now;
+    frame.timestamp = stamp;
     if (PassesFilters(frame, filters_)) rx_.push_back(frame);
   }
 }
@@ -283,6 +296,8 @@ void CannelloniBus::TakeDatagram(std::span<const std::uint8_t> bytes) {
 std::optional<CanFrame> CannelloniBus::Receive(std::chrono::milliseconds timeout) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   std::array<std::uint8_t, 65536> buf;  // any UDP datagram, so an oversized one is seen whole
+  // Room for the SCM_TIMESTAMPNS cmsg; aligned as cmsghdr needs.
+  alignas(cmsghdr) std::array<std::uint8_t, CMSG_SPACE(sizeof(timespec))> control;
   while (true) {
     {
       const std::lock_guard lock(mu_);
@@ -296,10 +311,27 @@ std::optional<CanFrame> CannelloniBus::Receive(std::chrono::milliseconds timeout
       }
     }
     sockaddr_in from{};
-    socklen_t from_len = sizeof from;
-    const ssize_t n =
-        recvfrom(fd_, buf.data(), buf.size(), 0, reinterpret_cast<sockaddr*>(&from), &from_len);
+    iovec iov{buf.data(), buf.size()};
+    msghdr msg{};
+    msg.msg_name = &from;
+    msg.msg_namelen = sizeof from;
+    msg.msg_iov = &iov;
+    msg.msg_iovlen = 1;
+    msg.msg_control = control.data();
+    msg.msg_controllen = control.size();
+    const ssize_t n = recvmsg(fd_, &msg, 0);
     if (n >= 0) {
+      std::optional<std::chrono::nanoseconds> kernel_time;
+      for (cmsghdr* c = CMSG_FIRSTHDR(&msg); c != nullptr; c = CMSG_NXTHDR(&msg, c)) {
+        if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SCM_TIMESTAMPNS &&
+            c->cmsg_len >= CMSG_LEN(sizeof(timespec))) {
+          timespec ts;
+          std::memcpy(&ts, CMSG_DATA(c), sizeof ts);
+          if (ts.tv_sec != 0 || ts.tv_nsec != 0) {
+            kernel_time = std::chrono::seconds(ts.tv_sec) + std::chrono::nanoseconds(ts.tv_nsec);
+          }
+        }
+      }
       const std::lock_guard lock(mu_);
       if (from.sin_addr.s_addr != remote_ip_ || from.sin_port != remote_port_) {
         ++counters_.wrong_peer;
@@ -310,14 +342,14 @@ std::optional<CanFrame> CannelloniBus::Receive(std::chrono::milliseconds timeout
                      Endpoint(ip, ntohs(from.sin_port)));
         continue;
       }
-      TakeDatagram({buf.data(), static_cast<std::size_t>(n)});
+      TakeDatagram({buf.data(), static_cast<std::size_t>(n)}, kernel_time);
       continue;
     }
     if (errno == EINTR) continue;
     if (errno != EAGAIN && errno != EWOULDBLOCK) {
       // An ICMP port unreachable from an earlier send shows up here as ECONNREFUSED on some
       // stacks; nothing is lost on the receive side, so it is not an error of this call.
-      if (errno != ECONNREFUSED) spdlog::warn("{}: {}", name(), Errno("recvfrom"));
+      if (errno != ECONNREFUSED) spdlog::warn("{}: {}", name(), Errno("recvmsg"));
     }
     const auto now = std::chrono::steady_clock::now();
     if (now >= deadline) return std::nullopt;

@@ -100,6 +100,11 @@ void FrameLayout::Validate() const {
                   max - 7);
     throw BusError(BusErrorCode::kInvalidConfig, buf);
   }
+  if (max_counter_step < 1 || max_counter_step > 127) {
+    throw BusError(BusErrorCode::kInvalidConfig, "frame layout: max_counter_step " +
+                                                     std::to_string(max_counter_step) +
+                                                     " is outside 1..127");
+  }
 }
 
 CanFilter FrameLayout::Filter() const {
@@ -214,9 +219,12 @@ bool FrameDecoder::Advance(Sequence& seq, std::uint8_t counter) {
     return true;
   }
   const auto delta = static_cast<std::uint8_t>(counter - seq.last);
+  if (delta == 0) return false;  // a repeat: the reference stays
   seq.last = counter;
-  seq.sequence += delta;  // a jump shows as a gap in the sequence numbers after it
-  return delta == 1;
+  seq.sequence += delta;  // lost messages show as a gap in the sequence numbers
+  if (delta > layout_.max_counter_step) return false;  // a broken stream: resynchronise
+  counters_.lost_messages += delta - 1u;
+  return true;
 }
 
 FrameDecoder::Result FrameDecoder::Drop(std::uint64_t FrameCounters::*reason) {

@@ -2,11 +2,14 @@
 
 #include <arpa/inet.h>
 #include <modbus/modbus.h>
+#include <pthread.h>
+#include <sched.h>
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <cstring>
 #include <set>
 
 #include "surfgrind/drivers/modbus/bus_error.h"
@@ -81,6 +84,11 @@ void PollerConfig::Validate() const {
   CheckMs("reconnect_max", reconnect_max, reconnect_min.count(), 600000);
   if (stale_periods < 1 || stale_periods > 1000) {
     FailConfig("stale_periods", std::to_string(stale_periods) + " is outside 1..1000");
+  }
+  if (realtime_priority < 0 || realtime_priority > 99) {
+    FailConfig("realtime_priority",
+               std::to_string(realtime_priority) +
+                   " is outside 0..99 (0: normal priority, 1..99: SCHED_FIFO)");
   }
   if (blocks.empty()) FailConfig("blocks", "empty: nothing to poll");
   std::set<std::string> seen;
@@ -216,6 +224,8 @@ void ModbusPoller::Start() {
     started_ = true;
     stop_ = false;
     started_at_ = Clock::now();
+    counters_.realtime = false;  // the new thread asks again
+    realtime_refused_.clear();
   }
   thread_ = std::thread([this] { Run(); });
 }
@@ -235,6 +245,22 @@ void ModbusPoller::Stop() {
 }
 
 void ModbusPoller::Run() {
+  if (config_.realtime_priority > 0) {
+    // 250 Hz on a loaded host wants real-time scheduling; without the privilege the poller still
+    // works, only with the wake-up latency of a normal thread.
+    sched_param param{};
+    param.sched_priority = config_.realtime_priority;
+    const int err = pthread_setschedparam(pthread_self(), SCHED_FIFO, &param);
+    const std::lock_guard lock(mu_);
+    if (err == 0) {
+      counters_.realtime = true;
+    } else {
+      realtime_refused_ = "SCHED_FIFO priority " + std::to_string(config_.realtime_priority) +
+                          " refused (" + std::strerror(err) +
+                          "; needs CAP_SYS_NICE or LimitRTPRIO=), polling at normal priority";
+      spdlog::warn("modbus: {}", realtime_refused_);
+    }
+  }
   modbus_t* ctx = ctx_->ctx;
   std::vector<std::uint16_t> regs(kMaxReadRegisters);
   std::vector<double> values(names_.size());
@@ -375,6 +401,7 @@ PollerStatus ModbusPoller::status() const {
     if (!s.last_error.empty()) s.detail += "; last error: " + s.last_error;
   } else {
     s.state = LinkState::kMonitoring;
+    s.detail = realtime_refused_;
   }
   return s;
 }

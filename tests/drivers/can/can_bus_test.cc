@@ -17,6 +17,7 @@
 #include <cstdint>
 #include <cstring>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "surfgrind/drivers/can/bus_error.h"
@@ -290,6 +291,70 @@ TEST(CannelloniBus, CountsAndDropsMalformedDatagramsAndStrangers) {
   EXPECT_EQ(c.malformed, 2U);
   EXPECT_EQ(c.dropped, 3U);
   EXPECT_EQ(c.rx_frames, 1U);
+}
+
+// The kernel turns its receive timestamps on for the whole stack from a work item once the
+// first socket asks (net_enable_timestamp), and stamps a datagram that came before that when it
+// is read. A daemon's socket lives long; a test's new one waits a moment first.
+void LetTheKernelStartTimestamping() { std::this_thread::sleep_for(milliseconds(100)); }
+
+// A reader that wakes late must not make the frames look late: live mode takes each update's
+// dwell from these stamps. The datagram is read 50 ms after it was sent; its stamp must be the
+// kernel's receive time, near the send, and not the time of the read.
+TEST(CannelloniBus, StampsFramesWithTheKernelsReceiveTimeNotTheReadTime) {
+  using std::chrono::system_clock;
+  UdpPeer gateway;
+  CannelloniBus bus(CannelloniConfig(0, gateway.port()));
+  LetTheKernelStartTimestamping();
+  const std::vector<CanFrame> frames = {Classic(0x120, {1, 2, 3}), Classic(0x121, {4}),
+                                        Classic(0x122, {})};
+  const auto sent = system_clock::now().time_since_epoch();
+  gateway.SendTo(bus.local_port(), EncodeCannelloniPacket(0, frames));
+  std::this_thread::sleep_for(milliseconds(50));
+  std::vector<CanFrame> got;
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    const auto f = bus.Receive(kWait);
+    ASSERT_TRUE(f);
+    got.push_back(*f);
+  }
+  const auto read = system_clock::now().time_since_epoch();
+  const auto ms = [](auto d) { return std::chrono::duration<double, std::milli>(d).count(); };
+  EXPECT_GE(read - got[0].timestamp, milliseconds(40))
+      << "stamped " << ms(read - got[0].timestamp) << " ms before the read, "
+      << ms(got[0].timestamp - sent) << " ms after the send";
+  EXPECT_GE(got[0].timestamp, sent);
+  EXPECT_LT(got[0].timestamp - sent, milliseconds(10)) << ms(got[0].timestamp - sent) << " ms";
+  for (const CanFrame& f : got) EXPECT_EQ(f.timestamp, got[0].timestamp) << "one datagram";
+  EXPECT_EQ(bus.counters().no_kernel_timestamp, 0U);
+  EXPECT_EQ(bus.counters().rx_frames, frames.size());
+}
+
+// The same through the link, on the steady clock: the force sample's `received` is when the
+// datagram came, not when Poll read it.
+TEST(CannelloniBus, ALateReadDoesNotDelayTheLinksSampleTime) {
+  UdpPeer gateway;
+  CanLinkConfig config;
+  config.bus = CannelloniConfig(0, gateway.port());
+  CanLink link(MakeCanBus(config.bus), config);
+  link.Start();
+  LetTheKernelStartTimestamping();
+  const auto port = dynamic_cast<CannelloniBus&>(link.bus()).local_port();
+  ForceMessage force;
+  force.fz_n = 12.5;
+  const CanFrame frames[] = {EncodeForce(config.layout, force)};
+  const auto sent = SampleClock::now();
+  gateway.SendTo(port, EncodeCannelloniPacket(0, frames));
+  std::this_thread::sleep_for(milliseconds(50));
+  ASSERT_EQ(link.Poll(kWait), 1U);
+  const auto read = SampleClock::now();
+  const auto sample = link.LatestForce();
+  ASSERT_TRUE(sample);
+  const auto ms = [](auto d) { return std::chrono::duration<double, std::milli>(d).count(); };
+  EXPECT_GE(read - sample->received, milliseconds(40))
+      << "received " << ms(read - sample->received) << " ms before the read";
+  EXPECT_LT(sample->received - sent, milliseconds(10)) << ms(sample->received - sent) << " ms";
+  // The steady clock's offset from the system clock is read at Poll: a little slack for that.
+  EXPECT_GE(sample->received, sent - milliseconds(5));
 }
 
 TEST(CannelloniBus, ABusOffFromTheGatewayStopsSendsUntilTheRestart) {

@@ -267,8 +267,9 @@ TEST(FrameDecoder, CountsAndDropsABadChecksum) {
   EXPECT_FALSE(decoder.LatestForce());
 }
 
-TEST(FrameDecoder, CountsAndDropsARepeatedOrJumpingCounter) {
-  const FrameLayout layout = Base100();
+TEST(FrameDecoder, TakesAStepOverLostMessagesAndDropsARepeatOrALargeJump) {
+  FrameLayout layout = Base100();
+  layout.max_counter_step = 15;
   FrameDecoder decoder{layout};
   auto force = [&](std::uint8_t counter) {
     ForceMessage m;
@@ -281,14 +282,17 @@ TEST(FrameDecoder, CountsAndDropsARepeatedOrJumpingCounter) {
   EXPECT_EQ(force(255), R::kForce);
   EXPECT_EQ(force(0), R::kForce);    // wraps
   EXPECT_EQ(force(0), R::kDropped);  // repeat
-  EXPECT_EQ(force(3), R::kDropped);  // jump: dropped, and the new reference
+  EXPECT_EQ(force(3), R::kForce);    // 1 and 2 were lost: taken, the two counted
   EXPECT_EQ(force(4), R::kForce);
+  EXPECT_EQ(force(20), R::kDropped);  // a step of 16 is beyond 15: dropped, the new reference
+  EXPECT_EQ(force(21), R::kForce);
   const FrameCounters c = decoder.counters();
-  EXPECT_EQ(c.forces, 4U);
-  EXPECT_EQ(c.bad_counter, 2U);
-  EXPECT_DOUBLE_EQ(decoder.LatestForce()->normal_n, 4.0);
-  // 254, 255, 256, then 259, 260: the jump shows as a gap in the sequence.
-  EXPECT_EQ(decoder.LatestForce()->sequence, 260U);
+  EXPECT_EQ(c.forces, 6U);
+  EXPECT_EQ(c.bad_counter, 2U);  // the repeat and the large jump
+  EXPECT_EQ(c.lost_messages, 2U);
+  EXPECT_DOUBLE_EQ(decoder.LatestForce()->normal_n, 21.0);
+  // 254, 255, 256, 259, 260, then 276 (dropped), 277: the sequence unwraps across all of them.
+  EXPECT_EQ(decoder.LatestForce()->sequence, 277U);
 }
 
 TEST(FrameDecoder, AssemblesAPoseOnlyFromPartsWithOneCounter) {

@@ -6,9 +6,12 @@
 
 #include <cmath>
 #include <cstdint>
+#include <iostream>
+#include <string>
 #include <vector>
 
 #include "modbus/modbus_test_support.h"
+#include "surfgrind/drivers/modbus/bus_error.h"
 #include "surfgrind/drivers/modbus/poller.h"
 
 namespace surfgrind::drivers::modbus {
@@ -235,6 +238,58 @@ TEST(ModbusPoller, ReconnectsAfterTheServerIsRestarted) {
   EXPECT_TRUE(s.connected);
   EXPECT_FALSE(s.stale);
   EXPECT_GT(s.errors, 0u);
+}
+
+TEST(ModbusPoller, RefusesARealtimePriorityOutside0To99) {
+  for (const int priority : {-1, 100}) {
+    SCOPED_TRACE(priority);
+    PollerConfig config = PoseConfig(502);
+    config.realtime_priority = priority;
+    try {
+      ModbusPoller poller(config);
+      ADD_FAILURE() << "accepted";
+    } catch (const BusError& e) {
+      EXPECT_EQ(e.code(), BusErrorCode::kInvalidConfig);
+      EXPECT_EQ(std::string(e.what()),
+                "modbus.realtime_priority: " + std::to_string(priority) +
+                    " is outside 0..99 (0: normal priority, 1..99: SCHED_FIFO)");
+    }
+  }
+  for (const int priority : {0, 1, 99}) {
+    PollerConfig config = PoseConfig(502);
+    config.realtime_priority = priority;
+    EXPECT_NO_THROW(config.Validate()) << priority;
+  }
+}
+
+// With the privilege (root, CAP_SYS_NICE or RLIMIT_RTPRIO) the thread gets SCHED_FIFO; without
+// it the poller says so and polls all the same.
+TEST(ModbusPoller, PollsWithARealtimePriorityWhetherOrNotItIsGranted) {
+  TestServer server;
+  std::vector<std::uint16_t> regs(14);
+  WriteGeneration(regs.data(), 0);
+  server.SetHolding(0, regs);
+  PollerConfig config = PoseConfig(server.port());
+  config.realtime_priority = 1;
+  ModbusPoller poller(config);
+  EXPECT_FALSE(poller.status().realtime);
+  poller.Start();
+  std::uint64_t seq = 0;
+  for (int i = 0; i < 10; ++i) {
+    const auto snap = poller.WaitForNewer(seq, milliseconds(5000));
+    ASSERT_TRUE(snap.has_value()) << poller.status().detail;
+    seq = snap->sequence;
+  }
+  const PollerStatus s = poller.status();
+  EXPECT_EQ(s.state, LinkState::kMonitoring);
+  EXPECT_EQ(s.errors, 0u);
+  if (s.realtime) {
+    EXPECT_EQ(s.detail, "");
+  } else {
+    EXPECT_NE(s.detail.find("SCHED_FIFO priority 1 refused"), std::string::npos) << s.detail;
+  }
+  std::cout << "[          ] realtime " << (s.realtime ? "granted" : "refused: " + s.detail)
+            << "\n";
 }
 
 }  // namespace

@@ -128,6 +128,7 @@ const std::vector<std::pair<std::string, bool>> kDocumentedKeys = {
     {"cell_link.reconnect_min_ms", false},
     {"cell_link.reconnect_max_ms", false},
     {"cell_link.stale_periods", false},
+    {"cell_link.realtime_priority", false},
     {"cell_link.pose_frame", false},
     {"cell_link.blocks", false},
     {"modbus_server.enabled", false},
@@ -253,6 +254,7 @@ DaemonConfig EveryModbusTcpKeySet() {
   c.cell_link_reconnect_min_ms = 10;
   c.cell_link_reconnect_max_ms = 500;
   c.cell_link_stale_periods = 12;
+  c.cell_link_realtime_priority = 5;
   c.cell_link_pose_frame = "flange";
   c.cell_link_blocks = EveryBlockKeySet();
   return c;
@@ -865,6 +867,9 @@ INSTANTIATE_TEST_SUITE_P(
                 "surfgrindd.toml: cell_link.rate_hz", "must be a number, got a string"},
         BadCase{"StalePeriodsZero", ModbusToml("stale_periods = 0\n"),
                 "surfgrindd.toml: cell_link.stale_periods", "0 is outside 1..1000"},
+        BadCase{"RealtimePriorityOver99", ModbusToml("realtime_priority = 100\n"),
+                "surfgrindd.toml: cell_link.realtime_priority",
+                "100 is outside 0..99 (0: normal priority, 1..99: SCHED_FIFO)"},
         BadCase{"UnitIdOverTcp", ModbusToml("unit_id = 256\n"),
                 "surfgrindd.toml: cell_link.unit_id", "256 is outside 0..255"},
         BadCase{"TcpPortZero", ModbusToml("", "port = 1502", "port = 0"),
@@ -1413,6 +1418,9 @@ TEST(ConfigReload, EachChangedKeyIsClassifiedAsDocumented) {
       one.cell_link_reconnect_max_ms = tcp.cell_link_reconnect_max_ms;
     }
     if (key == "cell_link.stale_periods") one.cell_link_stale_periods = tcp.cell_link_stale_periods;
+    if (key == "cell_link.realtime_priority") {
+      one.cell_link_realtime_priority = tcp.cell_link_realtime_priority;
+    }
     if (key == "cell_link.pose_frame") one.cell_link_pose_frame = tcp.cell_link_pose_frame;
     if (key == "cell_link.blocks") one.cell_link_blocks = tcp.cell_link_blocks;
     if (key == "modbus_server.enabled") one.modbus_server_enabled = every.modbus_server_enabled;

@@ -192,11 +192,13 @@ TEST_F(CellLinkTest, LoopbackCanLinkArmsOnTheHeartbeatAndCountsABadCounter) {
   CellLinkHealth h = link->health();
   EXPECT_EQ(h.state, LinkState::kMonitoring);
   EXPECT_EQ(h.detail, "armed but no heartbeat from the cell yet");
-  EXPECT_EQ(CounterNames(h), (std::vector<std::string>{
-                                 "frames", "tx_frames", "error_frames", "bus_off", "restarts",
-                                 "dropped", "malformed", "wrong_peer", "overflow", "tx_dropped",
-                                 "poses", "forces", "heartbeats", "bad_length", "bad_checksum",
-                                 "bad_counter", "bad_value", "incomplete_poses"}));
+  EXPECT_EQ(CounterNames(h),
+            (std::vector<std::string>{
+                "frames",      "tx_frames",     "error_frames",        "bus_off",
+                "restarts",    "dropped",       "malformed",           "wrong_peer",
+                "overflow",    "tx_dropped",    "no_kernel_timestamp", "poses",
+                "forces",      "heartbeats",    "bad_length",          "bad_checksum",
+                "bad_counter", "lost_messages", "bad_value",           "incomplete_poses"}));
 
   // Heartbeat (0x126: counter 0, status ok), then forces (0x120: counter, Fz in 0.01 N little
   // endian, Fx and Fy "not available" 0x8000): Fz 12.34 N, then 56.78 N.

@@ -169,6 +169,9 @@ struct DaemonConfig {
   int cell_link_reconnect_max_ms = 2000;     // reconnect_max_ms: ... up to this
   int cell_link_stale_periods = 5;           // stale_periods: fault after this many periods
                                              // without a successful cycle (1..1000)
+  int cell_link_realtime_priority = 0;       // realtime_priority: 0 off; 1..99 SCHED_FIFO for the
+                                             // Modbus polling thread (needs LimitRTPRIO= or
+                                             // CAP_SYS_NICE; refused: a warning, normal priority)
   std::string cell_link_pose_frame = "tool";  // pose_frame: "tool" or "flange", what the pose
                                               // fields (x, y, z, qw, qx, qy, qz) describe
   std::vector<ModbusBlock> cell_link_blocks;  // [[cell_link.blocks]]: the register map

@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <deque>
 #include <mutex>
+#include <optional>
 #include <span>
 #include <string>
 #include <thread>
@@ -59,6 +60,9 @@ class CannelloniBus final : public CanBus {
   // at once when the flush timeout is zero. A datagram the system refuses is counted as
   // tx_dropped (UDP: the far side cannot tell either), after throwing kIo for that frame's call.
   void Send(const CanFrame& frame) override;
+  // poll() + recvmsg(), non-blocking. Each frame's timestamp is its datagram's kernel receive
+  // time (SO_TIMESTAMPNS), so it does not depend on when this is called; the frames of one
+  // datagram share it.
   std::optional<CanFrame> Receive(std::chrono::milliseconds timeout) override;
   void SetFilters(std::vector<CanFilter> filters) override;
   BusState state() const override;
@@ -73,8 +77,11 @@ class CannelloniBus final : public CanBus {
  private:
   void FlushLocked();  // tx_mu_ held
   void FlusherLoop(std::stop_token stop);
-  // Decodes one datagram into the receive queue (mu_ held).
-  void TakeDatagram(std::span<const std::uint8_t> bytes);
+  // Decodes one datagram into the receive queue (mu_ held). Its frames all get `kernel_time`,
+  // the kernel's receive time (CLOCK_REALTIME since the epoch), or the time of this call when the
+  // kernel gave none (counted as no_kernel_timestamp).
+  void TakeDatagram(std::span<const std::uint8_t> bytes,
+                    std::optional<std::chrono::nanoseconds> kernel_time);
 
   const CanBusConfig config_;
   int fd_ = -1;

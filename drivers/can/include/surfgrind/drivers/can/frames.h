@@ -49,6 +49,11 @@ struct FrameLayout {
   // unassigned, so the block can share a bus with CANopen devices.
   std::uint32_t base_id = 0x120;
   bool extended = false;
+  // The largest counter step a receiver takes as the same stream after lost messages (AUTOSAR
+  // E2E's MaxDeltaCounter): a step of 2..max_counter_step is accepted, its step - 1 messages
+  // counted as lost; a larger one is a broken stream (dropped, and the new reference). 15 is
+  // 60 ms at 250 Hz. 1..127 (beyond half the counter's range, forward and back blur).
+  int max_counter_step = 15;
 
   // Throws BusError(kInvalidConfig) naming the field and the limit.
   void Validate() const;
@@ -99,21 +104,25 @@ struct HeartbeatSample {
 // Since construction (or Reset). Every frame of the block that is not accepted is counted once,
 // under the first reason that applies, in this order.
 struct FrameCounters {
-  std::uint64_t poses = 0;        // pose samples delivered
-  std::uint64_t forces = 0;       // force samples delivered
-  std::uint64_t heartbeats = 0;   // heartbeats delivered
-  std::uint64_t bad_length = 0;   // wrong DLC for its id, an FD pose on a classic id, or RTR
-  std::uint64_t bad_crc = 0;      // checksum mismatch
-  std::uint64_t bad_counter = 0;  // a repeated counter, or a jump (the stream resynchronises)
-  std::uint64_t bad_value = 0;    // an unknown frame number, a quaternion far from unit, ...
+  std::uint64_t poses = 0;       // pose samples delivered
+  std::uint64_t forces = 0;      // force samples delivered
+  std::uint64_t heartbeats = 0;  // heartbeats delivered
+  std::uint64_t bad_length = 0;  // wrong DLC for its id, an FD pose on a classic id, or RTR
+  std::uint64_t bad_crc = 0;     // checksum mismatch
+  // A repeated counter, or a step beyond max_counter_step (the stream resynchronises).
+  std::uint64_t bad_counter = 0;
+  // Messages missing in the counter sequence: a step of n (2..max_counter_step) lost n - 1.
+  std::uint64_t lost_messages = 0;
+  std::uint64_t bad_value = 0;  // an unknown frame number, a quaternion far from unit, ...
   // Pose parts thrown away because a part with another counter came before the pose was whole.
   std::uint64_t incomplete_poses = 0;
 };
 
 // Turns the block's frames into samples. Frames outside the block are ignored. The counter of
-// each message kind (pose, force, heartbeat) must step by one: a repeat or a jump drops that
-// message and takes its counter as the new reference, so one lost message costs the next one
-// too, and a stuck sender (repeating itself) is never taken as alive. The first message after
+// each message kind (pose, force, heartbeat) steps by one: a step of up to max_counter_step is
+// taken (the messages in between were lost, and counted); a repeat, or a larger jump, drops that
+// message and takes its counter as the new reference, so a stuck sender (repeating itself) is
+// never taken as alive. The first message after
 // construction or Reset() is accepted as it is. A classic pose is assembled only from four parts
 // that carry the same counter, in any order. Thread-safe.
 class FrameDecoder {
@@ -148,7 +157,7 @@ class FrameDecoder {
     std::uint64_t sequence = 0;
   };
   // Whether `counter` is the next one; updates the reference either way.
-  static bool Advance(Sequence& seq, std::uint8_t counter);
+  bool Advance(Sequence& seq, std::uint8_t counter);  // with mu_ held
 
   Result FeedPosePart(int part, const CanFrame& frame, SampleClock::time_point received);
   Result AcceptPose(std::uint8_t counter, int frame_number, const Eigen::Vector3d& p_mm,

@@ -58,6 +58,12 @@ struct PollerConfig {
   // PoseSample::frame.
   PoseFrame pose_frame = PoseFrame::kTool;
   std::vector<BlockConfig> blocks;
+  // 0 (the default): the polling thread runs at the normal priority. 1..99: it asks for
+  // SCHED_FIFO at this priority when it starts, so a loaded host does not make it wake late. That
+  // needs CAP_SYS_NICE or an RLIMIT_RTPRIO of at least this value (systemd: LimitRTPRIO=); when
+  // refused, one warning is logged, polling goes on at normal priority and
+  // PollerStatus::realtime says so.
+  int realtime_priority = 0;
 
   // Throws BusError(kInvalidConfig) naming "modbus.<field>" (blocks as "modbus.blocks[i]").
   // Besides each block's rules: field names are unique over all blocks; the pose fields
@@ -82,12 +88,19 @@ struct PollerStatus {
   std::string detail;
   bool connected = false;
   bool stale = true;
-  std::uint64_t sequence = 0;       // of the newest snapshot
-  std::uint64_t polls = 0;          // cycles attempted while connected
-  std::uint64_t errors = 0;         // failed requests and failed connects
-  std::uint64_t reconnects = 0;     // successful connects after the first
-  std::uint64_t missed_cycles = 0;  // deadlines passed while a cycle was still running
-  std::string last_error;           // of the latest failure, empty before one
+  std::uint64_t sequence = 0;    // of the newest snapshot
+  std::uint64_t polls = 0;       // cycles attempted while connected
+  std::uint64_t errors = 0;      // failed requests and failed connects
+  std::uint64_t reconnects = 0;  // successful connects after the first
+  // Poll deadlines skipped: after each cycle, the deadlines after its own that had already passed
+  // when its last response came. They are skipped, never run in a burst. A cycle that woke late
+  // (or took long) but ended before the next deadline misses nothing and is not counted, though
+  // its snapshot came late; the time spent reconnecting is not counted either.
+  std::uint64_t missed_cycles = 0;
+  std::string last_error;  // of the latest failure, empty before one
+  // Whether the polling thread runs SCHED_FIFO: true once it has that; false with
+  // realtime_priority 0, and when it was refused (then `detail` also says so while monitoring).
+  bool realtime = false;
 };
 
 class ModbusPoller : public PoseSource, public ForceSource {
@@ -154,6 +167,7 @@ class ModbusPoller : public PoseSource, public ForceSource {
   std::optional<std::chrono::steady_clock::time_point> last_success_;
   std::chrono::steady_clock::time_point started_at_;
   PollerStatus counters_;
+  std::string realtime_refused_;  // why SCHED_FIFO was refused; empty when not asked or granted
 };
 
 }  // namespace surfgrind::drivers::modbus
