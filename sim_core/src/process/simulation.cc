@@ -39,8 +39,8 @@ ContactSolverOptions SolverOptions() {
 }
 
 // The Shepard accumulators' row length for nx columns: a multiple of eight floats with room for
-// an eight-lane window at any multiple of four below nx (the narrow scatter's aligned adds).
-size_t ScatterStride(int nx) { return (static_cast<size_t>(nx) + 14) / 8 * 8; }
+// a sixteen-lane window at any multiple of eight below nx (the narrow scatter's windows).
+size_t ScatterStride(int nx) { return (static_cast<size_t>(std::max(nx, 1)) - 1) / 8 * 8 + 16; }
 
 double SpacingEstimate(const WorkpieceModel& m) {
   std::vector<float> r;
@@ -185,58 +185,112 @@ inline void Load8(const float* p, V8f& v) { std::memcpy(&v, p, sizeof v); }
 inline void Store8(float* p, const V8f& v) { std::memcpy(p, &v, sizeof v); }
 inline void Store8(int32_t* p, const V8i& v) { std::memcpy(p, &v, sizeof v); }
 
-// For a first column at offset `shift` in its aligned window: which lanes of a point's weights
-// (row 0's four columns, then row 1's) go to each window lane, and which window lanes take one.
-struct WindowShift {
-  V8i index_a, index_b, keep;
-};
-constexpr WindowShift kWindow[4] = {
-    {{0, 1, 2, 3, 0, 0, 0, 0}, {4, 5, 6, 7, 0, 0, 0, 0}, {-1, -1, -1, -1, 0, 0, 0, 0}},
-    {{0, 0, 1, 2, 3, 0, 0, 0}, {0, 4, 5, 6, 7, 0, 0, 0}, {0, -1, -1, -1, -1, 0, 0, 0}},
-    {{0, 0, 0, 1, 2, 3, 0, 0}, {0, 0, 4, 5, 6, 7, 0, 0}, {0, 0, -1, -1, -1, -1, 0, 0}},
-    {{0, 0, 0, 0, 1, 2, 3, 0}, {0, 0, 0, 4, 5, 6, 7, 0}, {0, 0, 0, -1, -1, -1, -1, 0}},
-};
+// The narrow scatter's staging slots: each point has four slots of kSlot floats (its weights of
+// stencil row 0, of row 1, then its weighted heights of row 0 and of row 1), each twelve zeros
+// and then the four values of columns is .. is + 3. An unaligned eight-lane load at slot + 12 - s
+// (s = is mod 8) puts the four values in window lanes s .. s + 3 and zeros in the others, and
+// one at slot + 20 - s the lanes past eight in the next eight lanes; the loads reach at most
+// twelve floats into the next slot, whose first twelve are zeros (the last point has a pad slot).
+constexpr int kSlot = 16, kSlotsPerPoint = 4;
+constexpr size_t kScatterBlock = 64;  // points per block
+constexpr size_t kScatterSlots = (kScatterBlock + 1) * kSlotsPerPoint * kSlot;
 
-// An 8 x 8 transpose: v[c + 4 r] holds stencil place (c, r) of eight points (lane q = point q);
-// out[8 q, 8 q + 8) gets point q's places, row 0's four columns then row 1's.
-inline void Transpose8x8(const V8f* v, float* out) {
-  V8f s[8];  // s[4 r + k]: row r's places of point k (low half) and point k + 4 (high half)
+// For eight points: v[c + 4 r] holds stencil place (c, r) (column is + c of row j0 + r) of the
+// eight points (lane q = point q); writes each point's row r values (four columns) to its slot
+// `first + r` (slots at `slots`, kSlotsPerPoint * kSlot floats per point), at offset 12.
+inline void TransposeToSlots(const V8f* v, float* slots, int first) {
   for (int r = 0; r < 2; ++r) {
     const V8f* p = v + 4 * r;
     const V8f t0 = __builtin_shufflevector(p[0], p[1], 0, 8, 1, 9, 4, 12, 5, 13);
     const V8f t1 = __builtin_shufflevector(p[0], p[1], 2, 10, 3, 11, 6, 14, 7, 15);
     const V8f t2 = __builtin_shufflevector(p[2], p[3], 0, 8, 1, 9, 4, 12, 5, 13);
     const V8f t3 = __builtin_shufflevector(p[2], p[3], 2, 10, 3, 11, 6, 14, 7, 15);
-    s[4 * r] = __builtin_shufflevector(t0, t2, 0, 1, 8, 9, 4, 5, 12, 13);
-    s[4 * r + 1] = __builtin_shufflevector(t0, t2, 2, 3, 10, 11, 6, 7, 14, 15);
-    s[4 * r + 2] = __builtin_shufflevector(t1, t3, 0, 1, 8, 9, 4, 5, 12, 13);
-    s[4 * r + 3] = __builtin_shufflevector(t1, t3, 2, 3, 10, 11, 6, 7, 14, 15);
-  }
-  for (int k = 0; k < 4; ++k) {
-    Store8(out + 8 * k, __builtin_shufflevector(s[k], s[4 + k], 0, 1, 2, 3, 8, 9, 10, 11));
-    Store8(out + 8 * (k + 4), __builtin_shufflevector(s[k], s[4 + k], 4, 5, 6, 7, 12, 13, 14, 15));
+    // s_k: row r's four places of point k (low half) and of point k + 4 (high half).
+    const V8f s[4] = {__builtin_shufflevector(t0, t2, 0, 1, 8, 9, 4, 5, 12, 13),
+                      __builtin_shufflevector(t0, t2, 2, 3, 10, 11, 6, 7, 14, 15),
+                      __builtin_shufflevector(t1, t3, 0, 1, 8, 9, 4, 5, 12, 13),
+                      __builtin_shufflevector(t1, t3, 2, 3, 10, 11, 6, 7, 14, 15)};
+    for (int k = 0; k < 4; ++k) {
+      float* lo = slots + (kSlotsPerPoint * k + first + r) * kSlot + 12;
+      float* hi = slots + (kSlotsPerPoint * (k + 4) + first + r) * kSlot + 12;
+      Store4(lo, __builtin_shufflevector(s[k], s[k], 0, 1, 2, 3));
+      Store4(hi, __builtin_shufflevector(s[k], s[k], 4, 5, 6, 7));
+    }
   }
 }
 
-// Stencils of at most four columns (2 r < 4 dx; the default 64 x 64 grid has 2 r = 3.5 dx): one
-// eight-lane vector holds four columns of two rows. Points go in blocks, and the weights are
+// Adds a point's staged values (p = its first slot + 12 - s) to the sixteen-lane windows of
+// its two rows: weights of row 0 (low, high eight lanes), of row 1, then the weighted heights.
+inline void AddSlots(const float* p, V8f& wa0, V8f& wa1, V8f& wb0, V8f& wb1, V8f& za0, V8f& za1,
+                     V8f& zb0, V8f& zb1) {
+  V8f v;
+  Load8(p, v);
+  wa0 += v;
+  Load8(p + 8, v);
+  wa1 += v;
+  Load8(p + kSlot, v);
+  wb0 += v;
+  Load8(p + kSlot + 8, v);
+  wb1 += v;
+  Load8(p + 2 * kSlot, v);
+  za0 += v;
+  Load8(p + 2 * kSlot + 8, v);
+  za1 += v;
+  Load8(p + 3 * kSlot, v);
+  zb0 += v;
+  Load8(p + 3 * kSlot + 8, v);
+  zb1 += v;
+}
+
+// Stencils of at most four columns (2 r < 4 dx; the default 64 x 64 grid has 2 r = 3.5 dx): a
+// point's stencil lies in a window of sixteen columns (two eight-lane vectors) at the multiple
+// of eight below its first column, in two rows. Points go in blocks, and the weights are
 // computed eight points at a time with a point per lane: each point's first column and rows,
 // then for each of the eight stencil places (four columns of two rows) its squared distance and
 // weight, the column centres computed as the table has them (x0 + (i + 0.5) dx). A transpose
-// turns the eight place vectors into each point's weights of a row (four lanes), which it then
-// adds to the accumulators, point after point. Lanes outside the radius add exactly nothing,
-// so each cell sums the same terms in the same order as a scalar loop would.
+// writes each point's values to its staging slots. The adds then go point after point into
+// eight accumulator vectors held in registers (two rows, two halves, weights and weighted
+// heights) while consecutive points share a window, which they mostly do (the surfels come in
+// the index's cell order); a change of window stores them and loads the next (same addresses
+// and sizes, so the loads are forwarded from the stores). Lanes outside the radius add exactly
+// nothing, so each cell sums the same terms in the same order as a scalar loop would.
 __attribute__((target_clones("avx2", "default"))) void ScatterNarrow(
     const float* xs, const float* ys, const float* zs, size_t stride, size_t n,
-    const ScatterLayout& g, float* wsum, float* zsum) {
-  constexpr size_t kBlock = 256;
+    const ScatterLayout& g, float* wsum, float* zsum, float* slot_buffer) {
+  constexpr size_t kBlock = kScatterBlock;
   alignas(32) float bx[kBlock], by[kBlock], bz[kBlock];
   alignas(32) int32_t first_col[kBlock], row0[kBlock], row1[kBlock];
-  // Per point: its first accumulator, row j0 column is (-1: the stencil misses the grid), and
-  // its weights and weighted heights, row j0's four columns then row j0 + 1's.
-  alignas(32) int32_t offset[kBlock];
-  alignas(32) float bw[kBlock * 8], bwz[kBlock * 8];
+  // Per point: its window's first accumulator (row j0, the multiple of eight below its first
+  // column; -1: the stencil misses the grid) and the first column's place in it.
+  alignas(32) int32_t window[kBlock], shift[kBlock];
+  // The staging slots (kScatterSlots floats, one pad point past the block, zeros where no value
+  // is written: only the values are written below, so the zeros stay).
+  float* const slots = slot_buffer;
   const size_t row = g.stride;
+  // The accumulators in registers: window `at` (-1: none yet), rows j0 and j0 + 1, low and
+  // high eight columns.
+  int32_t at = -1;
+  V8f wa0{}, wa1{}, wb0{}, wb1{}, za0{}, za1{}, zb0{}, zb1{};
+  auto store_window = [&] {
+    Store8(wsum + at, wa0);
+    Store8(wsum + at + 8, wa1);
+    Store8(wsum + at + row, wb0);
+    Store8(wsum + at + row + 8, wb1);
+    Store8(zsum + at, za0);
+    Store8(zsum + at + 8, za1);
+    Store8(zsum + at + row, zb0);
+    Store8(zsum + at + row + 8, zb1);
+  };
+  auto load_window = [&] {
+    Load8(wsum + at, wa0);
+    Load8(wsum + at + 8, wa1);
+    Load8(wsum + at + row, wb0);
+    Load8(wsum + at + row + 8, wb1);
+    Load8(zsum + at, za0);
+    Load8(zsum + at + 8, za1);
+    Load8(zsum + at + row, zb0);
+    Load8(zsum + at + row + 8, zb1);
+  };
   for (size_t k0 = 0; k0 < n; k0 += kBlock) {
     const size_t m = std::min(kBlock, n - k0);
     for (size_t l = 0; l < m; ++l) {
@@ -245,6 +299,7 @@ __attribute__((target_clones("avx2", "default"))) void ScatterNarrow(
       bz[l] = zs[(k0 + l) * stride];
     }
     for (size_t l = m; l < (m + 7) / 8 * 8; ++l) bx[l] = by[l] = bz[l] = 0;  // lanes never used
+    V8i tall{};  // any stencil of more than two rows in the block
     for (size_t l = 0; l < m; l += 8) {
       V8f qx, qy, qz;
       Load8(bx + l, qx);
@@ -263,7 +318,10 @@ __attribute__((target_clones("avx2", "default"))) void ScatterNarrow(
       Store8(row0 + l, js);
       Store8(row1 + l, je);
       const V8i hits = (is < g.nx) & (js <= je);
-      Store8(offset + l, hits ? js * static_cast<int32_t>(row) + is0 : V8i{} - 1);
+      tall |= hits & (je > js + 1);
+      const V8i s = is0 & 7;
+      Store8(window + l, hits ? js * static_cast<int32_t>(row) + (is0 - s) : V8i{} - 1);
+      Store8(shift + l, s);
       // The row centres as the table has them: y0 + (j + 0.5) dy.
       const V8f jf = __builtin_convertvector(js, V8f);
       const V8f dya = qy - (g.y0 + (jf + 0.5f) * g.dy);
@@ -283,63 +341,73 @@ __attribute__((target_clones("avx2", "default"))) void ScatterNarrow(
           wz[c + 4 * r] = reinterpret_cast<V8f>(reinterpret_cast<V8i>(w[c + 4 * r] * qz) & in);
         }
       }
-      Transpose8x8(w, bw + 8 * l);
-      Transpose8x8(wz, bwz + 8 * l);
+      float* block_slots = slots + l * kSlotsPerPoint * kSlot;
+      TransposeToSlots(w, block_slots, 0);
+      TransposeToSlots(wz, block_slots, 2);
     }
-    for (size_t l = 0; l < m; ++l) {
-      const int32_t at = offset[l];
-      if (at < 0) continue;
-      const int is = first_col[l], j0 = row0[l], j1 = row1[l];
-      // The adds go to the eight-lane window at the multiple of four below the first column,
-      // the point's four columns shifted into place and zeros (which change nothing) around
-      // them: consecutive points then read back exactly what the last one stored (partly
-      // overlapping stores defeat the store-to-load forwarding and stall each add).
-      const int shift = is & 3;
-      float* ws = wsum + (at - shift);
-      float* zsr = zsum + (at - shift);
-      V8f pw, pwz;
-      Load8(bw + 8 * l, pw);
-      Load8(bwz + 8 * l, pwz);
-      const V8i& lanes_a = kWindow[shift].index_a;
-      const V8i& lanes_b = kWindow[shift].index_b;
-      const V8i& keep = kWindow[shift].keep;
-      V8f acc;
-      Load8(ws, acc);
-      Store8(ws, acc + reinterpret_cast<V8f>(reinterpret_cast<V8i>(__builtin_shuffle(pw, lanes_a)) &
-                                             keep));
-      Load8(ws + row, acc);
-      Store8(ws + row, acc + reinterpret_cast<V8f>(
-                                 reinterpret_cast<V8i>(__builtin_shuffle(pw, lanes_b)) & keep));
-      Load8(zsr, acc);
-      Store8(zsr, acc + reinterpret_cast<V8f>(
-                            reinterpret_cast<V8i>(__builtin_shuffle(pwz, lanes_a)) & keep));
-      Load8(zsr + row, acc);
-      Store8(zsr + row, acc + reinterpret_cast<V8f>(
-                                  reinterpret_cast<V8i>(__builtin_shuffle(pwz, lanes_b)) & keep));
-      if (j1 > j0 + 1) {
-        // A third row or more (the radius reaches past two row pitches): the next pairs, one
-        // point at a time.
-        const float qx = bx[l], qy = by[l], qz = bz[l];
-        const V4f ddx = qx - Load4(g.cx + is);
-        const V4f ddx2 = ddx * ddx;
-        for (int j = j0 + 2; j <= j1; j += 2) {
-          const float da = qy - g.cy[j], db = qy - g.cy[j + 1];
-          const float a2 = da * da, b2 = db * db;
-          const V8f d2 = __builtin_shufflevector(ddx2 + a2, ddx2 + b2, 0, 1, 2, 3, 4, 5, 6, 7);
-          const V8i in = d2 <= g.r2;
-          const V8f wj =
-              reinterpret_cast<V8f>(reinterpret_cast<V8i>(1.0f / (d2 + kShepardFloorMm2)) & in);
-          const V8f wzj = reinterpret_cast<V8f>(reinterpret_cast<V8i>(wj * qz) & in);
-          float* wsj = wsum + row * j + is;
-          float* zsj = zsum + row * j + is;
-          Store4(wsj, Load4(wsj) + __builtin_shufflevector(wj, wj, 0, 1, 2, 3));
-          Store4(wsj + row, Load4(wsj + row) + __builtin_shufflevector(wj, wj, 4, 5, 6, 7));
-          Store4(zsj, Load4(zsj) + __builtin_shufflevector(wzj, wzj, 0, 1, 2, 3));
-          Store4(zsj + row, Load4(zsj + row) + __builtin_shufflevector(wzj, wzj, 4, 5, 6, 7));
+    bool any_tall = false;
+    for (int q = 0; q < 8; ++q) any_tall |= tall[q] != 0;
+    if (!any_tall) {
+      for (size_t l = 0; l < m; ++l) {
+        const int32_t wl = window[l];
+        if (wl < 0) continue;
+        if (wl != at) {
+          if (at >= 0) store_window();
+          at = wl;
+          load_window();
         }
+        const float* p = slots + l * kSlotsPerPoint * kSlot + 12 - shift[l];
+        AddSlots(p, wa0, wa1, wb0, wb1, za0, za1, zb0, zb1);
+      }
+      continue;
+    }
+    // A block with a stencil of three rows or more (the radius reaches past two row pitches):
+    // point after point straight to memory, the rows past the second one pair at a time.
+    if (at >= 0) store_window();
+    at = -1;
+    for (size_t l = 0; l < m; ++l) {
+      const int32_t wl = window[l];
+      if (wl < 0) continue;
+      V8f v0, v1, v2, v3, v4, v5, v6, v7;
+      Load8(wsum + wl, v0);
+      Load8(wsum + wl + 8, v1);
+      Load8(wsum + wl + row, v2);
+      Load8(wsum + wl + row + 8, v3);
+      Load8(zsum + wl, v4);
+      Load8(zsum + wl + 8, v5);
+      Load8(zsum + wl + row, v6);
+      Load8(zsum + wl + row + 8, v7);
+      AddSlots(slots + l * kSlotsPerPoint * kSlot + 12 - shift[l], v0, v1, v2, v3, v4, v5, v6, v7);
+      Store8(wsum + wl, v0);
+      Store8(wsum + wl + 8, v1);
+      Store8(wsum + wl + row, v2);
+      Store8(wsum + wl + row + 8, v3);
+      Store8(zsum + wl, v4);
+      Store8(zsum + wl + 8, v5);
+      Store8(zsum + wl + row, v6);
+      Store8(zsum + wl + row + 8, v7);
+      const int is = first_col[l], j0 = row0[l], j1 = row1[l];
+      const float qx = bx[l], qy = by[l], qz = bz[l];
+      const V4f ddx = qx - Load4(g.cx + is);
+      const V4f ddx2 = ddx * ddx;
+      for (int j = j0 + 2; j <= j1; j += 2) {
+        const float da = qy - g.cy[j], db = qy - g.cy[j + 1];
+        const float a2 = da * da, b2 = db * db;
+        const V8f d2 = __builtin_shufflevector(ddx2 + a2, ddx2 + b2, 0, 1, 2, 3, 4, 5, 6, 7);
+        const V8i in = d2 <= g.r2;
+        const V8f wj =
+            reinterpret_cast<V8f>(reinterpret_cast<V8i>(1.0f / (d2 + kShepardFloorMm2)) & in);
+        const V8f wzj = reinterpret_cast<V8f>(reinterpret_cast<V8i>(wj * qz) & in);
+        float* wsj = wsum + row * j + is;
+        float* zsj = zsum + row * j + is;
+        Store4(wsj, Load4(wsj) + __builtin_shufflevector(wj, wj, 0, 1, 2, 3));
+        Store4(wsj + row, Load4(wsj + row) + __builtin_shufflevector(wj, wj, 4, 5, 6, 7));
+        Store4(zsj, Load4(zsj) + __builtin_shufflevector(wzj, wzj, 0, 1, 2, 3));
+        Store4(zsj + row, Load4(zsj + row) + __builtin_shufflevector(wzj, wzj, 4, 5, 6, 7));
       }
     }
   }
+  if (at >= 0) store_window();
 }
 
 // Any stencil: rows one by one, columns four at a time, lanes past the last column masked.
@@ -392,7 +460,10 @@ __attribute__((target_clones("avx2", "default"))) void ShepardNormalise(const fl
       const V8i any = w > 0;
       const V8f h = reinterpret_cast<V8f>(reinterpret_cast<V8i>(z / w) & any);
       Store8(height + c0 + i, h);
-      const V8u8 m = __builtin_convertvector(any & 1, V8u8);
+      // The low byte of each lane (GCC 12 leaves a vector conversion to bytes scalar).
+      using V32u8 = uint8_t __attribute__((vector_size(32)));
+      const V32u8 bytes = reinterpret_cast<V32u8>(any & 1);
+      const V8u8 m = __builtin_shufflevector(bytes, bytes, 0, 4, 8, 12, 16, 20, 24, 28);
       std::memcpy(mask + c0 + i, &m, sizeof m);
     }
     for (; i < nx; ++i) {
@@ -440,7 +511,8 @@ void ShepardScatter(const float* xs, const float* ys, const float* zs, size_t st
   // Four columns hold every stencil row if 2 r < 4 dx (a row spans at most floor(2 r / dx) + 1
   // columns); the margin keeps float rounding of the first column on the safe side.
   if (2 * radius_mm < 3.99 * grid.dx_mm) {
-    ScatterNarrow(xs, ys, zs, stride, n, g, wsum, zsum);
+    if (scratch.slots.size() != kScatterSlots) scratch.slots.assign(kScatterSlots, 0.0f);
+    ScatterNarrow(xs, ys, zs, stride, n, g, wsum, zsum, scratch.slots.data());
   } else {
     ScatterWide(xs, ys, zs, stride, n, g, wsum, zsum);
   }
@@ -686,11 +758,23 @@ size_t Localise(const SurfelIndex::CellOrder& c, size_t begin, size_t end, const
 // --- Removal ----------------------------------------------------------------------------
 
 // removal[c] = k p[c] where p[c] > 0, else 0 (the product in double, as the general power law
-// has it), in vector lanes.
+// has it), four cells at a time (GCC 12 left the plain loop scalar).
 __attribute__((target_clones("avx2", "default"))) void RemovalLinear(const float* __restrict p,
                                                                      size_t n, double k,
                                                                      float* __restrict removal) {
-  for (size_t c = 0; c < n; ++c) {
+  using V4d = double __attribute__((vector_size(32)));
+  using V4l = int64_t __attribute__((vector_size(32)));
+  size_t c = 0;
+  for (; c + 4 <= n; c += 4) {
+    const V4d pc = __builtin_convertvector(Load4(p + c), V4d);
+    const V4f r = __builtin_convertvector(k * pc, V4f);
+    const V4l pos = pc > 0;
+    Store4(removal + c,
+           pos[0] | pos[1] | pos[2] | pos[3]
+               ? reinterpret_cast<V4f>(reinterpret_cast<V4i>(r) & __builtin_convertvector(pos, V4i))
+               : V4f{});
+  }
+  for (; c < n; ++c) {
     const double pc = p[c];
     removal[c] = pc > 0 ? static_cast<float>(k * pc) : 0.0f;
   }

@@ -83,6 +83,8 @@ struct GriddingScratch {
   std::vector<uint32_t> cell_start, cell_ids, cursor;
   // Shepard: weight and weighted-height sums in padded rows ((nx + 4) x (ny + 1)), cell centres.
   std::vector<float> wsum, zsum, centre_x, centre_y;
+  // The narrow scatter's staging slots: zeros except where it writes its points' values.
+  std::vector<float> slots;
 };
 void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& grid,
                 const GriddingParams& params, GriddingScratch& scratch, std::span<float> height_mm,
