@@ -656,7 +656,9 @@ void BM_LiveUpdate(benchmark::State& state, v1::ContactModel contact_model) {
       const std::string path =
           std::string(dir) + "/live_" + v1::ContactModel_Name(contact_model) + ".csv";
       csv.reset(std::fopen(path.c_str(), "w"));
-      if (csv) std::fprintf(csv.get(), "update,planned_point,assessed,wall_us,cpu_us\n");
+      if (csv) {
+        std::fprintf(csv.get(), "update,planned_point,assessed,wall_us,cpu_us,iterations\n");
+      }
     }
     const Clock::time_point start = Clock::now() + milliseconds(10);
     for (std::size_t k = 0; k < samples.size(); ++k) {
@@ -671,8 +673,8 @@ void BM_LiveUpdate(benchmark::State& state, v1::ContactModel contact_model) {
       if (u.assessed) assessed_us.push_back(us);
       removed = u.total_removed_mm3;
       if (csv) {
-        std::fprintf(csv.get(), "%zu,%d,%d,%.1f,%.1f\n", k, u.planned_point, u.assessed ? 1 : 0, us,
-                     cpu_us.back());
+        std::fprintf(csv.get(), "%zu,%d,%d,%.1f,%.1f,%d\n", k, u.planned_point, u.assessed ? 1 : 0,
+                     us, cpu_us.back(), u.solver_iterations);
       }
     }
     std::size_t over = 0;

@@ -123,7 +123,9 @@ LiveUpdate LiveSimulation::Feed(const Eigen::Isometry3d& X_WC, double force_n, d
     cp.p_WC = s == steps ? p : Eigen::Vector3d(last_p_WC_ + t * (p - last_p_WC_));
     cp.q_WC = s == steps ? q_WC : last_q_WC_.slerp(t, q_WC);
     cp.force_n = s == steps ? force_n : last_force_n_ + t * (force_n - last_force_n_);
-    u.removed_mm3 += sim_->Step(cp, static_cast<int>(best_k)).removed_mm3;
+    const sim::ContactPointResult r = sim_->Step(cp, static_cast<int>(best_k));
+    u.removed_mm3 += r.removed_mm3;
+    u.solver_iterations += r.iterations;
   }
   u.steps = steps;
   u.total_removed_mm3 = sim_->removed_volume_mm3();

@@ -62,6 +62,7 @@ struct LiveUpdate {
   double pose_deviation_mm = 0, pose_deviation_deg = 0;
   double removed_mm3 = 0;         // this update
   int steps = 1;                  // contact steps it took (more when a gap was interpolated)
+  int solver_iterations = 0;      // the elastic solver's, summed over the steps (diagnostics)
   double total_removed_mm3 = 0;   // since the start
   bool assessed = false;          // `assessment` is from this update
   sim::Assessment assessment;     // over the toleranced patches, the latest
