@@ -253,6 +253,15 @@ struct Daemon::Impl {
   // outcome is audited (`audit` has who, peer and what was asked) before this returns or throws
   // (FAILED_PRECONDITION, NOT_FOUND) with the reason.
   v1::ReleaseProgramResponse ReleaseJob(store::AuditRecord audit);
+  // A release's audit record: now, who, from where, which job and the hash asked for.
+  static store::AuditRecord ReleaseAudit(const std::string& who, const std::string& peer,
+                                         const std::string& job_id, const std::string& sha256);
+  // Records a refused release (audit, metric, log) before it is answered.
+  void AuditRefusal(store::AuditRecord audit, const std::string& why);
+  // A PLC names a job by number, not by hash: its audit carries the job's own hash ("" when
+  // there is no such job, which the gate then reports).
+  store::AuditRecord PlcReleaseAudit(const std::string& job_id, const std::string& who,
+                                     const std::string& peer);
 
   // The PLC handshake's state for health and /metrics (pump thread).
   void RefreshPlcHealth();
@@ -345,15 +354,45 @@ class StreamWriter : public grpc::ServerWriteReactor<Msg> {
   std::shared_ptr<StreamSlot<Msg>> slot_;
 };
 
+store::AuditRecord Daemon::Impl::ReleaseAudit(const std::string& who, const std::string& peer,
+                                              const std::string& job_id,
+                                              const std::string& sha256) {
+  store::AuditRecord audit;
+  audit.at_unix_ms = NowUnixMs();
+  audit.who = who;
+  audit.peer = peer;
+  audit.action = "release";
+  audit.job_id = job_id;
+  audit.program_sha256 = sha256;
+  return audit;
+}
+
+void Daemon::Impl::AuditRefusal(store::AuditRecord audit, const std::string& why) {
+  audit.outcome = "refused";
+  audit.reason = why;
+  store->AppendAudit(audit);
+  if (releases) releases->WithLabels({"refused"}).Inc();
+  spdlog::warn("release refused: {}", why);
+}
+
+store::AuditRecord Daemon::Impl::PlcReleaseAudit(const std::string& job_id, const std::string& who,
+                                                 const std::string& peer) {
+  std::string sha256;
+  if (!job_id.empty()) {
+    try {
+      sha256 = jobs->Snapshot(job_id).program_sha256();
+    } catch (const Error&) {
+      // No such job: ReleaseJob audits and reports it.
+    }
+  }
+  return ReleaseAudit(who, peer, job_id, sha256);
+}
+
 v1::ReleaseProgramResponse Daemon::Impl::ReleaseJob(store::AuditRecord audit) {
   LogContext job_context(audit.job_id, audit.peer);
   // Every refusal is audited before it is answered.
   auto refuse = [&](ErrorCode code, const std::string& field, const std::string& why) {
-    audit.outcome = "refused";
-    audit.reason = why;
-    store->AppendAudit(audit);
-    if (releases) releases->WithLabels({"refused"}).Inc();
-    spdlog::warn("release refused: {}", why);
+    AuditRefusal(audit, why);
     throw Error(code, field, why);
   };
   v1::JobSnapshot s;
@@ -953,22 +992,14 @@ class Daemon::Impl::Releases : public v1::ReleaseService::CallbackService {
                                            v1::ReleaseProgramResponse* resp) override {
     return d_.Unary(ctx, "ReleaseProgram", std::nullopt, [&](const Caller& anonymous) {
       LogContext job_context(req->job_id(), anonymous.peer);
-      store::AuditRecord audit;
-      audit.at_unix_ms = NowUnixMs();
-      audit.who = anonymous.name;
-      audit.peer = anonymous.peer;
-      audit.action = "release";
-      audit.job_id = req->job_id();
-      audit.program_sha256 = req->program_sha256();
+      store::AuditRecord audit =
+          Impl::ReleaseAudit(anonymous.name, anonymous.peer, req->job_id(), req->program_sha256());
       // A caller without the controller role is refused, and that refusal is audited too.
       Caller c;
       try {
         c = d_.Authorize(ctx, Role::kController);
       } catch (const Error& e) {
-        audit.outcome = "refused";
-        audit.reason = e.what();
-        d_.store->AppendAudit(audit);
-        if (d_.releases) d_.releases->WithLabels({"refused"}).Inc();
+        d_.AuditRefusal(audit, e.what());
         throw;
       }
       audit.who = c.name;
@@ -1304,19 +1335,7 @@ void Daemon::Start() {
     PlcHooks hooks;
     hooks.release = [&d](const std::string& job_id, const std::string& who,
                          const std::string& peer) {
-      store::AuditRecord audit;
-      audit.at_unix_ms = NowUnixMs();
-      audit.who = who;
-      audit.peer = peer;
-      audit.action = "release";
-      audit.job_id = job_id;
-      // The PLC names the job it validated by number; the hash is that job's own.
-      try {
-        audit.program_sha256 = d.jobs->Snapshot(job_id).program_sha256();
-      } catch (const Error&) {
-        // ReleaseJob audits and reports the unknown job.
-      }
-      d.ReleaseJob(audit);
+      d.ReleaseJob(d.PlcReleaseAudit(job_id, who, peer));
       // A program the PLC releases is about to run: follow it live, if the cell link can (the
       // program before it has ended, so its record is stored first).
       if (d.settings.poses && d.settings.forces && d.live) {
@@ -1331,23 +1350,7 @@ void Daemon::Start() {
     };
     hooks.audit_refusal = [&d](const std::string& job_id, const std::string& who,
                                const std::string& peer, const std::string& reason) {
-      store::AuditRecord audit;
-      audit.at_unix_ms = NowUnixMs();
-      audit.who = who;
-      audit.peer = peer;
-      audit.action = "release";
-      audit.job_id = job_id;
-      if (!job_id.empty()) {
-        try {
-          audit.program_sha256 = d.jobs->Snapshot(job_id).program_sha256();
-        } catch (const Error&) {
-        }
-      }
-      audit.outcome = "refused";
-      audit.reason = reason;
-      d.store->AppendAudit(audit);
-      if (d.releases) d.releases->WithLabels({"refused"}).Inc();
-      spdlog::warn("release refused: {}", reason);
+      d.AuditRefusal(d.PlcReleaseAudit(job_id, who, peer), reason);
     };
     hooks.reset_fault = [&d]() -> std::string {
       d.link->ResetFault();

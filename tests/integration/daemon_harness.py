@@ -77,6 +77,21 @@ def plate_job(spacing_mm=1.0, contact_model="WINKLER"):
     return job
 
 
+def short_pass_job(tmp_root):
+    """The live-mode tests' job: plate_job() at 1 mm sampling with WINKLER, the band widened to
+    +-1 mm (so that it passes), shortened to x 20..50 mm (3 s of program at 10 mm/s). Returns
+    (the Job, the path of its proto JSON file in tmp_root, for surfgrind-rig)."""
+    from google.protobuf import json_format
+    job = plate_job(spacing_mm=1.0, contact_model="WINKLER")
+    job.tolerance.lower_mm, job.tolerance.upper_mm = -1.0, 1.0
+    job.program.paths[0].points[1].position_mm.x = 50
+    job.program.name = "plate-short"
+    path = os.path.join(tmp_root, "plate_short.json")
+    with open(path, "w") as f:
+        f.write(json_format.MessageToJson(job))
+    return job, path
+
+
 def submit_request(job, cell_name=None, idempotency_key=""):
     """A SubmitProgramRequest of a Job: the inline workpiece, the inline cell (or a stored one
     by name), the program and the tolerance."""

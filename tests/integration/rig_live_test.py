@@ -29,14 +29,7 @@ class RigLiveTest(unittest.TestCase):
     def setUpClass(cls):
         cls.tmp = h.new_tempdir("surfgrind_rig_live_")
         h.load_stubs(cls.tmp.name)
-        job = h.plate_job(spacing_mm=1.0, contact_model="WINKLER")
-        job.tolerance.lower_mm, job.tolerance.upper_mm = -1.0, 1.0
-        job.program.paths[0].points[1].position_mm.x = 50
-        cls.job = job
-        from google.protobuf import json_format
-        cls.job_file = os.path.join(cls.tmp.name, "plate_short.json")
-        with open(cls.job_file, "w") as f:
-            f.write(json_format.MessageToJson(job))
+        cls.job, cls.job_file = h.short_pass_job(cls.tmp.name)
 
     @classmethod
     def tearDownClass(cls):
