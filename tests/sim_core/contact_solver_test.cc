@@ -515,6 +515,49 @@ TEST(ContactSolver, ReportsNonConvergenceWithTheBestPressureSoFar) {
   EXPECT_TRUE(std::isfinite(f.force_n));
 }
 
+// A warm-started solver carries the last pressure and its displacements (u = K p) from solve to
+// solve, and updates u cell by cell when a few cells join or leave the contact. Against a solver
+// that starts every solve from nothing: a sphere cap moving across the grid (the contact set
+// changes every step), the force changing, a strip of cells masked and unmasked, position and
+// force control interleaved. A stale or wrongly updated u would show as a different pressure.
+TEST(ContactSolver, WarmStartedSolvesAgreeWithColdOnesAsTheContactMoves) {
+  const ContactGrid g = CenteredGrid(64, 64, 0.25, 0.25);
+  for (ContactModel model : {ContactModel::kHalfSpace, ContactModel::kElasticLayer}) {
+    const WheelSpec w = FlatWheel(model, 6, 0.45, 4);
+    ContactSolver warm(w, g), cold(w, g);
+    warm.set_warm_start(true);
+    cold.set_warm_start(false);
+    std::vector<float> h(static_cast<size_t>(g.nx) * g.ny), pw(h.size()), pc(h.size());
+    std::vector<uint8_t> mask(h.size(), 1);
+    for (int step = 0; step < 24; ++step) {
+      const double cx = -1.0 + 0.03 * step, rs = 60;  // mm: an eighth of a cell per step
+      for (int j = 0; j < g.ny; ++j)
+        for (int i = 0; i < g.nx; ++i) {
+          const double x = CellX(g, i) - cx, y = CellY(g, j);
+          h[i + g.nx * j] = static_cast<float>(-(x * x + y * y) / (2 * rs));
+          mask[i + g.nx * j] = (step % 5 == 3 && (i == 31 || i == 32) && j == 32) ? 0 : 1;
+        }
+      const bool position = step % 4 == 2;
+      const double force = 15 + 3 * (step % 3);
+      const ContactResult rw =
+          position ? warm.SolvePosition(h, mask, 0.35, pw) : warm.SolveForce(h, mask, force, pw);
+      const ContactResult rc =
+          position ? cold.SolvePosition(h, mask, 0.35, pc) : cold.SolveForce(h, mask, force, pc);
+      ASSERT_TRUE(rw.converged && rc.converged) << "step " << step;
+      if (!position) {
+        EXPECT_NEAR(rw.force_n, force, 1e-6 * force) << "step " << step;
+      }
+      double worst = 0;
+      for (size_t c = 0; c < h.size(); ++c)
+        worst = std::max(worst, std::fabs(static_cast<double>(pw[c]) - pc[c]));
+      EXPECT_LT(worst, 1e-5 * rc.max_pressure_mpa)
+          << "model " << static_cast<int>(model) << " step " << step;
+      EXPECT_NEAR(rw.approach_mm, rc.approach_mm, 1e-6) << "step " << step;
+      EXPECT_EQ(rw.contact_cells, rc.contact_cells) << "step " << step;
+    }
+  }
+}
+
 TEST(ContactSolver, SolvesAllocateNothingAfterConstruction) {
 #if defined(__SANITIZE_ADDRESS__)
   GTEST_SKIP() << "allocation counting is not meaningful under AddressSanitizer";

@@ -215,6 +215,236 @@ __attribute__((target_clones("avx2", "default"))) void WinklerPressures(const do
   *cells = m;
 }
 
+// --- The load-controlled CG's passes over the cells, four doubles at a time ---------------------
+// Each is a pass of SolveCgLoad; "the contact set" is the cells with p > 0. The default clone
+// computes the same bits as the AVX2 one (the same four-lane operations, in the same order).
+
+inline void Store4(double* p, const V4d& v) { std::memcpy(p, &v, sizeof v); }
+inline double HorizontalSum(const V4d& v) { return (v[0] + v[1]) + (v[2] + v[3]); }
+inline int HorizontalCount(const V4l& v) { return static_cast<int>(-(v[0] + v[1] + v[2] + v[3])); }
+
+// g = u - base everywhere; the sum of g over the contact set and the set's size.
+__attribute__((target_clones("avx2", "default"))) double PkGap(const double* u, const double* base,
+                                                               const double* p, int n, double* g,
+                                                               int* count) {
+  V4d s = V4d{};
+  V4l m = V4l{};
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d uv, bv, pv;
+    Load4(u + c, uv);
+    Load4(base + c, bv);
+    Load4(p + c, pv);
+    const V4d gv = uv - bv;
+    Store4(g + c, gv);
+    const V4l in = pv > 0;
+    s += in ? gv : V4d{};
+    m += in;
+  }
+  double ss = HorizontalSum(s);
+  int mm = HorizontalCount(m);
+  for (; c < n; ++c) {
+    g[c] = u[c] - base[c];
+    if (p[c] > 0) {
+      ss += g[c];
+      ++mm;
+    }
+  }
+  *count = mm;
+  return ss;
+}
+
+// The sum of (g - gbar)^2 over the contact set.
+__attribute__((target_clones("avx2", "default"))) double PkNorm(const double* g, const double* p,
+                                                                int n, double gbar) {
+  V4d s = V4d{};
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d gv, pv;
+    Load4(g + c, gv);
+    Load4(p + c, pv);
+    const V4d d = gv - gbar;
+    s += pv > 0 ? d * d : V4d{};
+  }
+  double ss = HorizontalSum(s);
+  for (; c < n; ++c)
+    if (p[c] > 0) ss += (g[c] - gbar) * (g[c] - gbar);
+  return ss;
+}
+
+// g -= gbar everywhere; the direction t = g + beta t on the contact set (0 off it); returns the
+// sum of g t over the set.
+__attribute__((target_clones("avx2", "default"))) double PkDirection(double* g, double* t,
+                                                                     const double* p, int n,
+                                                                     double gbar, double beta) {
+  V4d s = V4d{};
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d gv, tv, pv;
+    Load4(g + c, gv);
+    Load4(t + c, tv);
+    Load4(p + c, pv);
+    gv -= gbar;
+    const V4l in = pv > 0;
+    tv = in ? gv + beta * tv : V4d{};
+    Store4(g + c, gv);
+    Store4(t + c, tv);
+    s += in ? gv * tv : V4d{};
+  }
+  double ss = HorizontalSum(s);
+  for (; c < n; ++c) {
+    g[c] -= gbar;
+    t[c] = p[c] > 0 ? g[c] + beta * t[c] : 0.0;
+    if (p[c] > 0) ss += g[c] * t[c];
+  }
+  return ss;
+}
+
+// The sum of r over the contact set.
+__attribute__((target_clones("avx2", "default"))) double PkSetSum(const double* r, const double* p,
+                                                                  int n) {
+  V4d s = V4d{};
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d rv, pv;
+    Load4(r + c, rv);
+    Load4(p + c, pv);
+    s += pv > 0 ? rv : V4d{};
+  }
+  double ss = HorizontalSum(s);
+  for (; c < n; ++c)
+    if (p[c] > 0) ss += r[c];
+  return ss;
+}
+
+// The sum of (r - rbar) t over the contact set.
+__attribute__((target_clones("avx2", "default"))) double PkCurvature(const double* r,
+                                                                     const double* t,
+                                                                     const double* p, int n,
+                                                                     double rbar) {
+  V4d s = V4d{};
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d rv, tv, pv;
+    Load4(r + c, rv);
+    Load4(t + c, tv);
+    Load4(p + c, pv);
+    s += pv > 0 ? (rv - rbar) * tv : V4d{};
+  }
+  double ss = HorizontalSum(s);
+  for (; c < n; ++c)
+    if (p[c] > 0) ss += (r[c] - rbar) * t[c];
+  return ss;
+}
+
+// The step p - tau t on the contact set, clipped at 0, and -tau g on the cells that may carry
+// pressure, have none and penetrate (g < 0: added to the set); the old p into pold. Cells set
+// off the linear step (clipped or added) are listed in cell / amount (what they differ from
+// p - tau t by) while there are at most max_cells, and counted in *off; *added says whether
+// any was added. Returns the sum of the new p.
+__attribute__((target_clones("avx2", "default"))) double PkStep(
+    double* p, double* pold, const double* t, const double* g, const uint8_t* ok, int n, double tau,
+    int max_cells, int* cell, double* amount, int* off, bool* added) {
+  V4d s = V4d{};
+  int noff = 0;
+  bool any_added = false;
+  auto note = [&](int c, double a) {
+    if (noff < max_cells) {
+      cell[noff] = c;
+      amount[noff] = a;
+    }
+    ++noff;
+  };
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d pv, tv, gv;
+    V4u8 ok8;
+    Load4(p + c, pv);
+    Load4(t + c, tv);
+    Load4(g + c, gv);
+    std::memcpy(&ok8, ok + c, sizeof ok8);
+    Store4(pold + c, pv);
+    const V4d lin = pv - tau * tv;
+    const V4l in = pv > 0;
+    const V4l clip = in & (lin < 0);
+    const V4l add = ~in & (__builtin_convertvector(ok8, V4l) != 0) & (gv < 0);
+    const V4d addv = -tau * gv;
+    V4d pc = in ? lin : pv;
+    pc = clip ? V4d{} : pc;
+    pc = add ? addv : pc;
+    Store4(p + c, pc);
+    s += pc;
+    const V4l odd = clip | add;
+    if (odd[0] | odd[1] | odd[2] | odd[3]) {
+      for (int k = 0; k < 4; ++k) {
+        if (clip[k]) note(c + k, -lin[k]);
+        if (add[k]) {
+          note(c + k, addv[k]);
+          any_added = true;
+        }
+      }
+    }
+  }
+  double ss = HorizontalSum(s);
+  for (; c < n; ++c) {
+    const double old = p[c];
+    pold[c] = old;
+    double pc = old;
+    if (old > 0) {
+      pc = old - tau * t[c];
+      if (pc < 0) {
+        note(c, -pc);
+        pc = 0;
+      }
+    } else if (ok[c] && g[c] < 0) {
+      pc = -tau * g[c];
+      note(c, pc);
+      any_added = true;
+    }
+    p[c] = pc;
+    ss += pc;
+  }
+  *off = noff;
+  *added = any_added;
+  return ss;
+}
+
+// p *= scale; returns the sum of |p - pold|.
+__attribute__((target_clones("avx2", "default"))) double PkScale(double* p, const double* pold,
+                                                                 int n, double scale) {
+  V4d s = V4d{};
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d pv, ov;
+    Load4(p + c, pv);
+    Load4(pold + c, ov);
+    pv *= scale;
+    Store4(p + c, pv);
+    const V4d d = pv - ov;
+    s += d < 0 ? -d : d;
+  }
+  double ss = HorizontalSum(s);
+  for (; c < n; ++c) {
+    p[c] *= scale;
+    ss += std::fabs(p[c] - pold[c]);
+  }
+  return ss;
+}
+
+// u = scale (u - tau r).
+__attribute__((target_clones("avx2", "default"))) void PkDisplacement(double* u, const double* r,
+                                                                      int n, double tau,
+                                                                      double scale) {
+  int c = 0;
+  for (; c + 4 <= n; c += 4) {
+    V4d uv, rv;
+    Load4(u + c, uv);
+    Load4(r + c, rv);
+    Store4(u + c, scale * (uv - tau * rv));
+  }
+  for (; c < n; ++c) u[c] = scale * (u[c] - tau * r[c]);
+}
+
 }  // namespace
 
 double WheelGap(const WheelSpec& wheel, double x_mm, double y_mm) {
@@ -249,12 +479,30 @@ struct ContactSolver::Impl {
   std::vector<double> gap;   // WheelGap at the cell centres
   std::vector<double> base;  // height - gap (interference = base + delta)
   std::vector<uint8_t> ok;   // cell may carry pressure
-  std::vector<double> p, u, g, t, r, pold, prev_p;
+  std::vector<double> p, u, g, t, r, pold, prev_p, prev_u;
+  // u == K p (Convolve(p)) holds: kept through the CG's own updates and across solves (with
+  // prev_u), so a solve that starts from the last pressure needs no convolution to begin.
+  bool u_of_p = false;
+  bool prev_u_of_p = false;
   std::vector<double> kspec;  // real kernel spectrum, scaled by 1 / (px py)
+  // The real-space kernel unwrapped: K(di, dj) at kreal[(di + nx - 1) + (2 nx - 1)(dj + ny - 1)]
+  // for |di| < nx, |dj| < ny (what Convolve applies, up to rounding).
+  std::vector<double> kreal;
+  // The cells whose pressure an iteration set off the CG's linear update (clipped to 0, or
+  // added to the contact set), with the amount; up to kSparseCells, else a full convolution.
+  static constexpr int kSparseCells = 24;
+  int sparse_cell[kSparseCells];
+  double sparse_amount[kSparseCells];
+  // The convolution's transforms, pruned to the zero padding: the input has ny nonzero rows of
+  // nx values (rows of px), and only ny rows of the output are read. So the forward transform
+  // is ny real row transforms into spec (whose rows ny..py-1 stay zero) and ncx column
+  // transforms into spec2; the inverse is ncx column transforms in spec2 and ny row
+  // transforms. That skips py - ny = ny of the py row transforms each way.
   double* pad_in = nullptr;
   double* pad_out = nullptr;
   fftw_complex* spec = nullptr;
-  fftw_plan fwd = nullptr, inv = nullptr;
+  fftw_complex* spec2 = nullptr;
+  fftw_plan fwd_rows = nullptr, fwd_cols = nullptr, inv_cols = nullptr, inv_rows = nullptr;
   int ok_count = 0;
   double max_base = -kInf;  // Winkler: the largest base of a cell that may carry pressure
 
@@ -262,6 +510,13 @@ struct ContactSolver::Impl {
   ~Impl();
   void BuildKernel();
   void Convolve(const double* in, double* out);
+  // out += amount K(. - cell): one cell's influence from the real-space kernel (n multiply-adds,
+  // against two 4 n-point FFTs for a convolution).
+  void AddInfluence(int cell, double amount, double* out) const;
+  // After a CG update p' = scale (p - tau t + the off-update amounts of `off` cells), brings
+  // u = K p up to date: r = K t is known, so u' = scale (u - tau r + the cells' influences);
+  // a full convolution when more cells than kSparseCells changed.
+  void UpdateU(double tau, int off, double scale);
   int Prepare(std::span<const float> h, std::span<const uint8_t> mask);
   double TouchApproach() const;
   double Force() const;
@@ -278,7 +533,20 @@ struct ContactSolver::Impl {
   ContactResult SolveForceWinkler(std::span<const float> h, std::span<const uint8_t> mask,
                                   double force_n, std::span<float> out);
   ContactResult Finish(double delta, bool converged, int iterations, std::span<float> out);
+  // p (and u with it) from the previous solve when warm-starting, else 0.
+  void StartFromPrevious();
 };
+
+void ContactSolver::Impl::StartFromPrevious() {
+  if (warm && have_prev) {
+    std::copy(prev_p.begin(), prev_p.end(), p.begin());
+    if (prev_u_of_p) std::copy(prev_u.begin(), prev_u.end(), u.begin());
+    u_of_p = prev_u_of_p;
+  } else {
+    std::fill(p.begin(), p.end(), 0.0);
+    u_of_p = false;
+  }
+}
 
 ContactSolver::Impl::Impl(const WheelSpec& w, const ContactGrid& gr, const ContactSolverOptions& o)
     : wheel(w), grid(gr), opt(o) {
@@ -313,36 +581,51 @@ ContactSolver::Impl::Impl(const WheelSpec& w, const ContactGrid& gr, const Conta
   t.assign(n, 0.0);
   r.assign(n, 0.0);
   pold.assign(n, 0.0);
+  prev_u.assign(n, 0.0);
   px = 2 * nx;
   py = 2 * ny;
   ncx = px / 2 + 1;
   pad_in = fftw_alloc_real(static_cast<size_t>(px) * py);
   pad_out = fftw_alloc_real(static_cast<size_t>(px) * py);
   spec = fftw_alloc_complex(static_cast<size_t>(ncx) * py);
-  // FFTW_MEASURE, measured on this 2-core machine (padded 64^2 / 128^2 / 256^2 grids): planning
-  // 0.4 / 0.8 / 1.3 s the first time in a process (FFTW keeps the wisdom, so later solvers of the
-  // same size plan in about 1 ms), runs 1.1-2.4x faster than FFTW_ESTIMATE plans (ESTIMATE plans in
-  // 1.5-15 ms). Plans are made once per solver and run tens of thousands of times: MEASURE.
+  spec2 = fftw_alloc_complex(static_cast<size_t>(ncx) * py);
+  if (!pad_in || !pad_out || !spec || !spec2)
+    throw std::runtime_error("ContactSolver: FFTW buffers could not be allocated");
+  // FFTW_MEASURE, measured on this 2-core machine (padded 64^2 / 128^2 / 256^2 grids, as whole
+  // 2-D plans): planning 0.4 / 0.8 / 1.3 s the first time in a process (FFTW keeps the wisdom,
+  // so later solvers of the same size plan in about 1 ms), runs 1.1-2.4x faster than
+  // FFTW_ESTIMATE plans. Plans are made once per solver and run tens of thousands of times.
   {
     std::lock_guard<std::mutex> lock(FftwPlannerMutex());
-    fwd = fftw_plan_dft_r2c_2d(py, px, pad_in, spec, FFTW_MEASURE);
-    inv = fftw_plan_dft_c2r_2d(py, px, spec, pad_out, FFTW_MEASURE);
+    const int len_x = px, len_y = py;
+    fwd_rows = fftw_plan_many_dft_r2c(1, &len_x, ny, pad_in, nullptr, 1, px, spec, nullptr, 1, ncx,
+                                      FFTW_MEASURE);
+    fwd_cols = fftw_plan_many_dft(1, &len_y, ncx, spec, nullptr, ncx, 1, spec2, nullptr, ncx, 1,
+                                  FFTW_FORWARD, FFTW_MEASURE);
+    inv_cols = fftw_plan_many_dft(1, &len_y, ncx, spec2, nullptr, ncx, 1, spec2, nullptr, ncx, 1,
+                                  FFTW_BACKWARD, FFTW_MEASURE);
+    inv_rows = fftw_plan_many_dft_c2r(1, &len_x, ny, spec2, nullptr, 1, ncx, pad_out, nullptr, 1,
+                                      px, FFTW_MEASURE);
   }
-  if (!fwd || !inv) throw std::runtime_error("ContactSolver: FFTW planning failed");
+  if (!fwd_rows || !fwd_cols || !inv_cols || !inv_rows)
+    throw std::runtime_error("ContactSolver: FFTW planning failed");
   kspec.assign(static_cast<size_t>(ncx) * py, 0.0);
   BuildKernel();
+  // Planning wrote into the buffers: the padding of pad_in and rows ny.. of spec must be zero.
   std::fill(pad_in, pad_in + static_cast<size_t>(px) * py, 0.0);
+  std::fill(&spec[0][0], &spec[0][0] + 2 * static_cast<size_t>(ncx) * py, 0.0);
 }
 
 ContactSolver::Impl::~Impl() {
   {
     std::lock_guard<std::mutex> lock(FftwPlannerMutex());
-    if (fwd) fftw_destroy_plan(fwd);
-    if (inv) fftw_destroy_plan(inv);
+    for (fftw_plan plan : {fwd_rows, fwd_cols, inv_cols, inv_rows})
+      if (plan) fftw_destroy_plan(plan);
   }
   fftw_free(pad_in);
   fftw_free(pad_out);
   fftw_free(spec);
+  fftw_free(spec2);
 }
 
 void ContactSolver::Impl::BuildKernel() {
@@ -415,27 +698,71 @@ void ContactSolver::Impl::BuildKernel() {
         k -= 0.25 * dx * dy * sum;
       }
   }
-  // Spectrum of the (even) kernel: real up to rounding; keep the real part, scaled for c2r.
+  // The kernel as the convolution applies it: the even part (the spectrum's real part, below).
+  const int kx = 2 * nx - 1, ky = 2 * ny - 1;
+  kreal.assign(static_cast<size_t>(kx) * ky, 0.0);
+  auto wrapped = [&](int di, int dj) {
+    return kr[static_cast<size_t>((di + px) % px) + static_cast<size_t>(px) * ((dj + py) % py)];
+  };
+  for (int dj = -(ny - 1); dj < ny; ++dj)
+    for (int di = -(nx - 1); di < nx; ++di)
+      kreal[static_cast<size_t>(di + nx - 1) + static_cast<size_t>(kx) * (dj + ny - 1)] =
+          0.5 * (wrapped(di, dj) + wrapped(-di, -dj));
+  // Spectrum of the (even) kernel: real up to rounding; keep the real part, scaled for c2r. The
+  // kernel fills the padded grid, so it takes a whole 2-D transform (made once, not measured);
+  // its layout (py rows of ncx) is the one the pruned transforms produce.
   std::copy(kr.begin(), kr.end(), pad_in);
-  fftw_execute_dft_r2c(fwd, pad_in, spec);
+  fftw_plan whole;
+  {
+    std::lock_guard<std::mutex> lock(FftwPlannerMutex());
+    whole = fftw_plan_dft_r2c_2d(py, px, pad_in, spec2, FFTW_ESTIMATE);
+  }
+  if (!whole) throw std::runtime_error("ContactSolver: FFTW planning failed");
+  fftw_execute(whole);
+  {
+    std::lock_guard<std::mutex> lock(FftwPlannerMutex());
+    fftw_destroy_plan(whole);
+  }
   const double scale = 1.0 / (static_cast<double>(px) * py);
-  for (size_t m = 0; m < kspec.size(); ++m) kspec[m] = spec[m][0] * scale;
+  for (size_t m = 0; m < kspec.size(); ++m) kspec[m] = spec2[m][0] * scale;
 }
 
 void ContactSolver::Impl::Convolve(const double* in, double* out) {
   for (int j = 0; j < ny; ++j)
     std::copy(in + static_cast<size_t>(nx) * j, in + static_cast<size_t>(nx) * (j + 1),
               pad_in + static_cast<size_t>(px) * j);
-  fftw_execute_dft_r2c(fwd, pad_in, spec);
+  fftw_execute(fwd_rows);
+  fftw_execute(fwd_cols);
   const size_t nc = kspec.size();
   for (size_t m = 0; m < nc; ++m) {
-    spec[m][0] *= kspec[m];
-    spec[m][1] *= kspec[m];
+    spec2[m][0] *= kspec[m];
+    spec2[m][1] *= kspec[m];
   }
-  fftw_execute_dft_c2r(inv, spec, pad_out);
+  fftw_execute(inv_cols);
+  fftw_execute(inv_rows);
   for (int j = 0; j < ny; ++j)
     std::copy(pad_out + static_cast<size_t>(px) * j, pad_out + static_cast<size_t>(px) * j + nx,
               out + static_cast<size_t>(nx) * j);
+}
+
+void ContactSolver::Impl::AddInfluence(int cell, double amount, double* out) const {
+  const int i0 = cell % nx, j0 = cell / nx;
+  const size_t kx = 2 * static_cast<size_t>(nx) - 1;
+  for (int j = 0; j < ny; ++j) {
+    const double* k = kreal.data() + (nx - 1 - i0) + kx * (j - j0 + ny - 1);
+    double* o = out + static_cast<size_t>(nx) * j;
+    for (int i = 0; i < nx; ++i) o[i] += amount * k[i];
+  }
+}
+
+void ContactSolver::Impl::UpdateU(double tau, int off, double scale) {
+  if (off > kSparseCells) {
+    Convolve(p.data(), u.data());
+  } else {
+    PkDisplacement(u.data(), r.data(), n, tau, scale);
+    for (int k = 0; k < off; ++k) AddInfluence(sparse_cell[k], scale * sparse_amount[k], u.data());
+  }
+  u_of_p = true;
 }
 
 int ContactSolver::Impl::Prepare(std::span<const float> h, std::span<const uint8_t> mask) {
@@ -471,11 +798,15 @@ bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
   // load rescaling; the constraint is just p >= 0 on the cells that may carry pressure.
   double psum = 0;
   for (int c = 0; c < n; ++c) {
-    if (!ok[c]) p[c] = 0;
+    if (!ok[c] && p[c] != 0) {
+      p[c] = 0;
+      u_of_p = false;
+    }
     psum += p[c];
   }
   if (psum <= 0) {
     // Cold start: p = s max(I, 0) with the energy-minimising s = v.I / v.Kv.
+    u_of_p = false;
     bool any = false;
     for (int c = 0; c < n; ++c) {
       const double ic = ok[c] ? base[c] + delta : 0;
@@ -484,6 +815,7 @@ bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
     }
     if (!any) {
       std::fill(p.begin(), p.end(), 0.0);
+      u_of_p = false;
       return true;
     }
     Convolve(t.data(), r.data());
@@ -494,8 +826,11 @@ bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
     }
     const double s = den > 0 ? num / den : 0;
     for (int c = 0; c < n; ++c) p[c] = s * t[c];
+    for (int c = 0; c < n; ++c) u[c] = s * r[c];  // K (s t)
+    u_of_p = true;
   }
-  Convolve(p.data(), u.data());
+  if (!u_of_p) Convolve(p.data(), u.data());
+  u_of_p = true;
   bool restart = true;
   double g_old = 1;
   for (int it = 0; it < opt.max_iterations; ++it) {
@@ -518,7 +853,8 @@ bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
       }
     if (!(den > 0)) return false;
     const double tau = num / den;
-    bool extra = false, added = false;
+    bool added = false;
+    int off = 0;  // cells set off the linear update p - tau t (sparse_cell while <= kSparseCells)
     double dsum = 0, nsum = 0;
     for (int c = 0; c < n; ++c) {
       const double old = p[c];
@@ -526,12 +862,21 @@ bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
       if (old > 0) {
         pc = old - tau * t[c];
         if (pc < 0) {
+          if (off < kSparseCells) {
+            sparse_cell[off] = c;
+            sparse_amount[off] = -pc;
+          }
+          ++off;
           pc = 0;
-          extra = true;
         }
       } else if (ok[c] && g[c] < 0) {
         pc = -tau * g[c];  // penetrating cell outside the contact set: add it, restart CG
-        extra = added = true;
+        if (off < kSparseCells) {
+          sparse_cell[off] = c;
+          sparse_amount[off] = pc;  // t = 0 here: all of it is off the linear update
+        }
+        ++off;
+        added = true;
       }
       p[c] = pc;
       dsum += std::fabs(pc - old);
@@ -542,11 +887,7 @@ bool ContactSolver::Impl::SolveCg(double delta, int* iterations) {
       restart = true;
       continue;
     }
-    if (extra) {
-      Convolve(p.data(), u.data());
-    } else {
-      for (int c = 0; c < n; ++c) u[c] -= tau * r[c];
-    }
+    UpdateU(tau, off, 1.0);
     restart = added;
     const double err = dsum / nsum;
     if (err < opt.tolerance && !added) return true;
@@ -558,10 +899,14 @@ double ContactSolver::Impl::SolveCgLoad(double force, double delta_guess, int* i
   const double target_sum = force / area;
   double psum = 0;
   for (int c = 0; c < n; ++c) {
-    if (!ok[c]) p[c] = 0;
+    if (!ok[c] && p[c] != 0) {
+      p[c] = 0;
+      u_of_p = false;
+    }
     psum += p[c];
   }
   if (psum <= 0) {
+    u_of_p = false;
     for (int c = 0; c < n; ++c) {
       const double ic = ok[c] ? base[c] + delta_guess : 0;
       p[c] = ic > 0 ? ic : 0;
@@ -569,76 +914,43 @@ double ContactSolver::Impl::SolveCgLoad(double force, double delta_guess, int* i
     }
     if (psum <= 0) return delta_guess;
   }
-  for (int c = 0; c < n; ++c) p[c] *= target_sum / psum;
-  Convolve(p.data(), u.data());
+  const double start_scale = target_sum / psum;
+  for (int c = 0; c < n; ++c) p[c] *= start_scale;
+  if (u_of_p) {
+    for (int c = 0; c < n; ++c) u[c] *= start_scale;
+  } else {
+    Convolve(p.data(), u.data());
+    u_of_p = true;
+  }
   bool restart = true;
   double g_old = 1, gbar = delta_guess;
   for (int it = 0; it < opt.max_iterations; ++it) {
     ++*iterations;
-    double gs = 0;
     int ns = 0;
-    for (int c = 0; c < n; ++c) {
-      g[c] = u[c] - base[c];  // the deformed gap plus delta
-      if (p[c] > 0) {
-        gs += g[c];
-        ++ns;
-      }
-    }
+    const double gs = PkGap(u.data(), base.data(), p.data(), n, g.data(), &ns);  // gap + delta
     if (ns == 0) break;
     gbar = gs / ns;
-    double gg = 0;
-    for (int c = 0; c < n; ++c) {
-      g[c] -= gbar;
-      if (p[c] > 0) gg += g[c] * g[c];
-    }
+    const double gg = PkNorm(g.data(), p.data(), n, gbar);
     if (gg == 0) break;
     const double beta = restart ? 0.0 : gg / g_old;
     g_old = gg;
-    for (int c = 0; c < n; ++c) t[c] = p[c] > 0 ? g[c] + beta * t[c] : 0.0;
+    const double num = PkDirection(g.data(), t.data(), p.data(), n, gbar, beta);
     Convolve(t.data(), r.data());
-    double rs = 0;
-    for (int c = 0; c < n; ++c)
-      if (p[c] > 0) rs += r[c];
-    const double rbar = rs / ns;
-    double num = 0, den = 0;
-    for (int c = 0; c < n; ++c)
-      if (p[c] > 0) {
-        num += g[c] * t[c];
-        den += (r[c] - rbar) * t[c];
-      }
+    const double rbar = PkSetSum(r.data(), p.data(), n) / ns;
+    const double den = PkCurvature(r.data(), t.data(), p.data(), n, rbar);
     if (!(den > 0)) break;
     const double tau = num / den;
-    bool extra = false, added = false;
-    double nsum = 0;
-    for (int c = 0; c < n; ++c) {
-      const double old = p[c];
-      pold[c] = old;
-      double pc = old;
-      if (old > 0) {
-        pc = old - tau * t[c];
-        if (pc < 0) {
-          pc = 0;
-          extra = true;
-        }
-      } else if (ok[c] && g[c] < 0) {
-        pc = -tau * g[c];
-        extra = added = true;
-      }
-      p[c] = pc;
-      nsum += pc;
+    bool added = false;
+    int off = 0;  // cells set off the linear step (as in SolveCg)
+    const double nsum = PkStep(p.data(), pold.data(), t.data(), g.data(), ok.data(), n, tau,
+                               kSparseCells, sparse_cell, sparse_amount, &off, &added);
+    if (!(nsum > 0)) {
+      u_of_p = false;
+      break;
     }
-    if (!(nsum > 0)) break;
     const double scale = target_sum / nsum;
-    double dsum = 0;
-    for (int c = 0; c < n; ++c) {
-      p[c] *= scale;
-      dsum += std::fabs(p[c] - pold[c]);
-    }
-    if (extra) {
-      Convolve(p.data(), u.data());
-    } else {
-      for (int c = 0; c < n; ++c) u[c] = scale * (u[c] - tau * r[c]);
-    }
+    const double dsum = PkScale(p.data(), pold.data(), n, scale);
+    UpdateU(tau, off, scale);
     restart = added;
     if (dsum / target_sum < opt.tolerance && !added) break;
   }
@@ -691,6 +1003,10 @@ ContactResult ContactSolver::Impl::Finish(double delta, bool converged, int iter
   res.max_pressure_mpa = pmax;
   res.contact_cells = cells;
   std::copy(p.begin(), p.end(), prev_p.begin());
+  if (!u.empty()) {
+    if (u_of_p) std::copy(u.begin(), u.end(), prev_u.begin());
+    prev_u_of_p = u_of_p;
+  }
   have_prev = true;
   return res;
 }
@@ -751,12 +1067,10 @@ ContactResult ContactSolver::SolvePosition(std::span<const float> height_mm,
   s.Prepare(height_mm, mask);
   if (!std::isfinite(approach_mm) || s.ok_count == 0) {
     std::fill(s.p.begin(), s.p.end(), 0.0);
+    s.u_of_p = false;
     return s.Finish(std::isfinite(approach_mm) ? approach_mm : 0.0, true, 0, pressure_mpa);
   }
-  if (s.warm && s.have_prev)
-    std::copy(s.prev_p.begin(), s.prev_p.end(), s.p.begin());
-  else
-    std::fill(s.p.begin(), s.p.end(), 0.0);
+  s.StartFromPrevious();
   int iters = 0;
   const bool conv = s.SolveCg(approach_mm, &iters);
   return s.Finish(approach_mm, conv, iters, pressure_mpa);
@@ -773,6 +1087,7 @@ ContactResult ContactSolver::SolveForce(std::span<const float> height_mm,
   s.Prepare(height_mm, mask);
   if (!(force_n > 0) || s.ok_count == 0) {
     std::fill(s.p.begin(), s.p.end(), 0.0);
+    s.u_of_p = false;
     return s.Finish(s.ok_count ? s.TouchApproach() : 0.0, true, 0, pressure_mpa);
   }
   const double d0 = s.TouchApproach();  // F(d0) = 0; F increases for delta > d0
@@ -780,10 +1095,7 @@ ContactResult ContactSolver::SolveForce(std::span<const float> height_mm,
 
   // Elastic models: bracketed root find on psi(delta) = F^(2/3) - Ft^(2/3) (close to linear for a
   // Hertzian F ~ (delta - d0)^(3/2)), each evaluation a PK-CG solve started from the previous one.
-  if (s.warm && s.have_prev)
-    std::copy(s.prev_p.begin(), s.prev_p.end(), s.p.begin());
-  else
-    std::fill(s.p.begin(), s.p.end(), 0.0);
+  s.StartFromPrevious();
   int iters = 0;
   const double target = std::cbrt(force_n * force_n);
   auto psi = [&](double f) { return std::cbrt(f * f) - target; };
