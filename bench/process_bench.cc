@@ -76,6 +76,8 @@ void BM_ContactStep(benchmark::State& state) {
   for (auto _ : state) {
     benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
     ++k;
+    // The displaced normals as a job brings them up to date: once at the end of its program.
+    if (k % points.size() == 0) sim.FlushNormals();
   }
   state.SetItemsProcessed(static_cast<int64_t>(k));
   state.counters["surfels"] = static_cast<double>(plate.model->size());
@@ -102,6 +104,7 @@ void BM_Program10k(benchmark::State& state) {
     ProcessSpec process;
     ProcessSimulation sim(*plate.model, s, Wheel(model), process);
     for (size_t k = 0; k < points.size(); ++k) sim.Step(points[k], static_cast<int>(k));
+    sim.FlushNormals();  // as RunProgram does: the job's outputs read them
     benchmark::DoNotOptimize(sim.removed_volume_mm3());
   }
   state.counters["points"] = static_cast<double>(points.size());

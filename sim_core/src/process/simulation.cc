@@ -91,8 +91,10 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   gridding_.centre_x.reserve(ScatterStride(grid_.nx));
   gridding_.centre_y.reserve(grid_.ny + 1);
   dirty_flag_.assign(model.size(), 0);
-  dirty_.assign(std::min(model.size(), 4 * kNormalBatch * expected / 8 + expected), 0);
-  normal_scratch_.reserve(5 * dirty_.size() + 64);
+  // Each surfel is listed at most once between flushes (its flag), and a flush recomputes each
+  // affected surfel once (stamped): both lists are bounded by the surfel count.
+  dirty_.assign(model.size(), 0);
+  normal_scratch_.reserve(model.size() + 64);
   normal_stamp_.stamp.assign(model.size(), 0);
 }
 
@@ -112,7 +114,6 @@ void ProcessSimulation::FlushNormals() {
   UpdateDisplacedNormals(model_, state_, dirty, normal_scratch_, normal_stamp_);
   for (uint32_t i : dirty) dirty_flag_[i] = 0;
   dirty_count_ = 0;
-  steps_since_flush_ = 0;
 }
 
 double ProcessSimulation::belt_factor() const {
@@ -1089,10 +1090,6 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
                                          1e-4 * (1 + std::abs(wheel_.rubber_thickness_mm)));
   double removed = 0;
   const double inv_dx = 1.0 / grid_.dx_mm, inv_dy = 1.0 / grid_.dy_mm;
-  // Room for every local surfel in the dirty list (a flush empties it; a larger contact than
-  // the constructor expected grows it, once).
-  if (dirty_count_ + n > dirty_.size()) FlushNormals();
-  if (n > dirty_.size()) dirty_.resize(n);
   RemovalScan scan;
   scan.box_x_lo = box_x_lo;
   scan.box_x_hi = box_x_hi;
@@ -1161,7 +1158,6 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   uint8_t* dirty_flag = dirty_flag_.data();
   uint32_t* dirty = dirty_.data();
   size_t dirty_count = dirty_count_;
-  size_t lowered = 0;
   for (size_t c = 0; c < lists.n_lowered; ++c) {
     const float dd = lists.lowered_mm[c];
     if (!(dd > 0)) continue;  // off the grid after all (above)
@@ -1172,20 +1168,17 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     index_.NoteMove(i, d_new);
     if (first_touch[i] < 0) first_touch[i] = index;
     last_touch[i] = index;
-    // Displaced normals are not needed inside a step; they are brought up to date in batches,
-    // each affected surfel once per batch (a surfel stays under the wheel for many steps).
+    // Displaced normals are not needed inside a step (it works with the design normals); the
+    // surfel is listed once, and FlushNormals brings it up to date once however many steps
+    // lowered it before (a surfel stays under the wheel for tens of steps, and passes overlap).
     dirty[dirty_count] = i;
     dirty_count += !dirty_flag[i];
     dirty_flag[i] = 1;
-    ++lowered;
   }
   dirty_count_ = dirty_count;
   out.removed_mm3 = removed;
   removed_mm3_ += removed;
   time_s_ += cp.dwell_s;
-  if (++steps_since_flush_ >= kNormalBatch || dirty_count_ + lowered > dirty_.size()) {
-    FlushNormals();
-  }
   index_.Refresh(state_);
   if (options.trace) {
     trace_.penetration_mm.resize(cells);

@@ -106,8 +106,9 @@ class ProcessSimulation {
   // contact seen (the first steps may grow them).
   ContactPointResult Step(const ContactPoint& cp, int index, const StepOptions& options = {});
 
-  // Brings every displaced normal up to date (Eq. 4). Steps do it in batches; call this before
-  // reading n_WD (outputs, snapshots).
+  // Brings every displaced normal up to date (Eq. 4), each surfel that steps lowered (and its
+  // dependents) once. Steps leave n_WD alone (they use the design normals): call this before
+  // reading n_WD (outputs, snapshots). RunProgram calls it at the end.
   void FlushNormals();
 
   const ContactTrace& last_trace() const { return trace_; }
@@ -148,11 +149,9 @@ class ProcessSimulation {
   std::vector<uint8_t> mask_;
   std::vector<int32_t> first_touch_, last_touch_;
   NormalStamps normal_stamp_;
-  static constexpr int kNormalBatch = 32;
   std::vector<uint32_t> dirty_;  // surfels whose normals are out of date: [0, dirty_count_)
   size_t dirty_count_ = 0;
   std::vector<uint8_t> dirty_flag_;
-  int steps_since_flush_ = 0;
   ContactTrace trace_;
 };
 
