@@ -35,18 +35,28 @@ long long Ms(drivers::SampleClock::duration d) {
   return std::chrono::duration_cast<std::chrono::milliseconds>(d).count();
 }
 
+// The non-negative integer `key` of a live.json (as WriteRecord writes it), or -1 if it has
+// none.
+int64_t IntegerOf(const std::string& json, std::string_view key) {
+  std::string quoted(1, '"');  // built in steps: GCC 12 warns (-Wrestrict) on "\"" + key
+  quoted.append(key);
+  quoted.append("\":");
+  const size_t at = json.find(quoted);
+  if (at == std::string::npos) return -1;
+  size_t i = at + quoted.size();
+  while (i < json.size() && json[i] == ' ') ++i;
+  if (i == json.size() || json[i] < '0' || json[i] > '9') return -1;
+  int64_t v = 0;
+  for (; i < json.size() && json[i] >= '0' && json[i] <= '9' && v < 100000000000000LL; ++i) {
+    v = v * 10 + (json[i] - '0');
+  }
+  return v;
+}
+
 // The "run" of a live.json, or 0 if it has none.
 int RunOf(const std::string& json) {
-  const std::string key = "\"run\":";
-  const size_t at = json.find(key);
-  if (at == std::string::npos) return 0;
-  size_t i = at + key.size();
-  while (i < json.size() && json[i] == ' ') ++i;
-  int run = 0;
-  for (; i < json.size() && json[i] >= '0' && json[i] <= '9' && run < 100000000; ++i) {
-    run = run * 10 + (json[i] - '0');
-  }
-  return run;
+  const int64_t run = IntegerOf(json, "run");
+  return run > 0 && run < 100000000 ? static_cast<int>(run) : 0;
 }
 
 }  // namespace
@@ -91,7 +101,13 @@ int LiveRunner::KeepPreviousRecord(const std::string& job_id) {
   const std::string n = std::to_string(previous);
   std::vector<std::pair<std::string, std::string_view>> files;
   if (d) files.emplace_back("as_ground_d-" + n + ".f32", *d);
-  if (csv) files.emplace_back("live-" + n + ".csv", *csv);
+  if (csv) {
+    // The lines its live.json vouches for: a crash may have left a tail past them.
+    std::string_view lines = *csv;
+    const int64_t bytes = json ? IntegerOf(*json, "live_csv_bytes") : -1;
+    if (bytes >= 0 && static_cast<uint64_t>(bytes) < lines.size()) lines = lines.substr(0, bytes);
+    files.emplace_back("live-" + n + ".csv", lines);
+  }
   if (json) files.emplace_back("live-" + n + ".json", *json);  // last, as in a checkpoint
   store_.WriteArtefacts(job_id, files);
   spdlog::info("live mode: kept the previous as-ground record of job {} as run {}", job_id, n);
@@ -129,7 +145,8 @@ v1::LiveState LiveRunner::Start(const std::string& job_id) {
   last_pose_received_.reset();
   interval_next_ = interval_count_ = 0;
   period_s_ = 0;
-  csv_ = kCsvHeader;
+  csv_durable_ = 0;
+  csv_unwritten_ = kCsvHeader;
   ckpt_.reset();
   writer_stop_ = false;
   {
@@ -361,7 +378,7 @@ void LiveRunner::WriterLoop() {
       c = std::move(*ckpt_);
       ckpt_.reset();
     }
-    csv_ += c.lines;
+    csv_unwritten_ += c.lines;
     try {
       WriteRecord(c, /*complete=*/false);
       ++checkpoints_written_;
@@ -376,6 +393,7 @@ void LiveRunner::WriterLoop() {
 }
 
 void LiveRunner::WriteRecord(const Checkpoint& c, bool complete) {
+  const uint64_t csv_bytes = csv_durable_ + csv_unwritten_.size();
   const std::string_view d(reinterpret_cast<const char*>(c.d_mm.data()),
                            c.d_mm.size() * sizeof(float));
   char json[768];
@@ -397,10 +415,20 @@ void LiveRunner::WriteRecord(const Checkpoint& c, bool complete) {
                 static_cast<unsigned long long>(c.updates),
                 static_cast<unsigned long long>(c.samples_dropped), c.removed_volume_mm3,
                 static_cast<long long>(started_unix_ms_), static_cast<long long>(c.unix_ms),
-                c.d_mm.size(), d.size(), csv_.size());
+                c.d_mm.size(), d.size(), static_cast<size_t>(csv_bytes));
   // live.json goes last: renamed after the files it describes.
-  store_.WriteArtefacts(
-      job_id_, {{"as_ground_d.f32", d}, {"live.csv", csv_}, {"live.json", std::string(json)}});
+  if (csv_durable_ == 0) {
+    // The run's first record replaces the files a previous run left (kept under numbered names
+    // by Start) all at once, so no live.json ever describes another run's live.csv.
+    store_.WriteArtefacts(
+        job_id_,
+        {{"as_ground_d.f32", d}, {"live.csv", csv_unwritten_}, {"live.json", std::string(json)}});
+  } else {
+    store_.WriteArtefactAt(job_id_, "live.csv", csv_durable_, csv_unwritten_);
+    store_.WriteArtefacts(job_id_, {{"as_ground_d.f32", d}, {"live.json", std::string(json)}});
+  }
+  csv_durable_ = csv_bytes;
+  csv_unwritten_.clear();
 }
 
 v1::LiveState LiveRunner::Stop() {
@@ -414,9 +442,9 @@ v1::LiveState LiveRunner::Stop() {
   }
   ckpt_cv_.notify_all();
   writer_.join();  // after the checkpoint it is writing, if any
-  if (ckpt_) csv_ += ckpt_->lines;
+  if (ckpt_) csv_unwritten_ += ckpt_->lines;
   ckpt_.reset();
-  csv_ += pending_;
+  csv_unwritten_ += pending_;
   pending_.clear();
   const live::LiveUpdate end = live_->Finish();
   Checkpoint c;
@@ -451,7 +479,7 @@ v1::LiveState LiveRunner::Stop() {
   }
   live_.reset();
   model_.reset();
-  csv_ = std::string();
+  csv_unwritten_ = std::string();
   ++version_;
   if (failure) std::rethrow_exception(failure);
   return State();

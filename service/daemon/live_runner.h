@@ -11,10 +11,15 @@
 // Crash safety: while it runs, a checkpoint of all three is written every
 // `checkpoint_interval` (1 s) or `checkpoint_updates` (250) updates, whichever comes first, by a
 // writer thread, so an update never waits for the disk (the loop hands over a copy of d and the
-// new csv lines; a slow disk merges checkpoints, it never queues them). Each checkpoint goes
-// through Store::WriteArtefacts (temporaries, renames with live.json last, a sync), so a reader
-// sees whole files. Stop writes the whole record with state "complete". After kill -9 the last
-// checkpoint is there: at most ~1 s of the record (plus a checkpoint being written) is lost.
+// new csv lines; a slow disk merges checkpoints, it never queues them). A checkpoint writes
+// only live.csv's new lines, at the length the last live.json gave (Store::WriteArtefactAt:
+// written, cut there, synced), then as_ground_d.f32 and live.json together (temporaries,
+// renames with live.json last, a sync): its cost does not grow with the run's length. The
+// run's first checkpoint writes all three whole. live.json's live_csv_bytes is the record:
+// after a crash live.csv may hold a tail past it (lines written before the crash, their
+// live.json not), which readers leave off and the next run's kept copy does not carry. Stop
+// writes the rest with state "complete". After kill -9 the last checkpoint is there: at most
+// ~1 s of the record (plus a checkpoint being written) is lost.
 // Starting live mode again on a job that has a record keeps the old one as live-<run>.json,
 // live-<run>.csv and as_ground_d-<run>.f32 before the new run writes its own.
 //
@@ -107,7 +112,8 @@ class LiveRunner {
   // Loop thread: the samples lost before this one (by sequence or by time, whichever is more);
   // learns the stream's period from the gap-free intervals.
   uint64_t MissedSamples(uint64_t dropped, double dt_s);
-  // Writes the three artefacts of the record (csv_ is the whole csv so far).
+  // Writes the record: live.csv's new lines (csv_unwritten_) after its csv_durable_ bytes,
+  // then as_ground_d.f32 and live.json together; the run's first record writes all three whole.
   void WriteRecord(const Checkpoint& c, bool complete);
   // Start: keeps an existing record of the job under numbered names; returns the new run.
   int KeepPreviousRecord(const std::string& job_id);
@@ -157,7 +163,10 @@ class LiveRunner {
   std::optional<Checkpoint> ckpt_;
   bool writer_stop_ = false;
   std::thread writer_;
-  std::string csv_;  // the whole csv so far; owned by the writer while it runs (then by Stop)
+  // live.csv: the bytes a live.json vouches for, and the lines after them not yet written.
+  // Owned by the writer while it runs (then by Stop).
+  uint64_t csv_durable_ = 0;
+  std::string csv_unwritten_;
   std::atomic<uint64_t> checkpoints_written_{0}, checkpoint_failures_{0};
 };
 

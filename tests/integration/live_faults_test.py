@@ -249,9 +249,14 @@ def ply_d(data):
     return [struct.unpack_from(fmt, data, end + i * size)[k] for i in range(count)]
 
 
-def csv_rows(path):
-    with open(path) as f:
-        lines = f.read().splitlines()
+def csv_rows(path, length=None):
+    """The header and rows of a live.csv; of its first `length` bytes when given (the record a
+    live.json vouches for: a crash may leave lines past it)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if length is not None:
+        data = data[:length]
+    lines = data.decode().splitlines()
     return lines[0], [line.split(",") for line in lines[1:]]
 
 
@@ -370,13 +375,17 @@ class LiveFaultsTest(unittest.TestCase):
         self.assertEqual(ckpt["surfels"], surfels)
         self.assertEqual(len(d_bytes), surfels * 4)
         self.assertEqual(ckpt["as_ground_d_f32_bytes"], len(d_bytes))
-        self.assertEqual(ckpt["live_csv_bytes"], len(csv_bytes))
+        # live.csv grows by appending: the checkpoint vouches for its first live_csv_bytes, and
+        # the kill may have come after lines were written but before their live.json.
+        self.assertGreaterEqual(len(csv_bytes), ckpt["live_csv_bytes"])
+        self.assertEqual(csv_bytes[ckpt["live_csv_bytes"] - 1:ckpt["live_csv_bytes"]], b"\n")
+        csv_record = csv_bytes[:ckpt["live_csv_bytes"]]
         d = struct.unpack("<%df" % surfels, d_bytes)
         finite = [x for x in d if not math.isnan(x)]
         self.assertGreater(len(finite), surfels // 2)
         self.assertTrue(all(-1.0 < x < 1.0 for x in finite), "d within the stock, mm")
         self.assertLess(min(finite), 0.2 - 1e-4, "expected the checkpoint to show grinding")
-        header, rows = csv_rows(cell.artefact("live.csv"))
+        header, rows = csv_rows(cell.artefact("live.csv"), ckpt["live_csv_bytes"])
         self.assertTrue(header.startswith("update,unix_ms,"), header)
         self.assertEqual(len(rows), ckpt["updates"])
         self.assertEqual([int(r[0]) for r in rows], list(range(1, ckpt["updates"] + 1)))
@@ -402,7 +411,7 @@ class LiveFaultsTest(unittest.TestCase):
         with open(cell.artefact("as_ground_d-1.f32"), "rb") as f:
             self.assertEqual(f.read(), d_bytes)
         with open(cell.artefact("live-1.csv"), "rb") as f:
-            self.assertEqual(f.read(), csv_bytes)
+            self.assertEqual(f.read(), csv_record, "the kept record leaves off a torn tail")
         _, rows2 = csv_rows(cell.artefact("live.csv"))
         self.assertEqual(len(rows2), final.updates)
 

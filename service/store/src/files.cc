@@ -137,6 +137,36 @@ void WriteFilesDurably(const std::filesystem::path& dir,
   if (::syncfs(fd.get()) != 0) ThrowErrno(dir, "cannot be synced", errno);
 }
 
+void WriteFileAtDurably(const std::filesystem::path& path, uint64_t offset,
+                        std::string_view bytes) {
+  struct stat st {};
+  const bool existed = ::stat(path.c_str(), &st) == 0;
+  Fd fd(::open(path.c_str(), O_WRONLY | O_CREAT | O_CLOEXEC, 0644));
+  if (fd.get() < 0) ThrowErrno(path, "cannot be written", errno);
+  if (::fstat(fd.get(), &st) != 0) ThrowErrno(path, "cannot be examined", errno);
+  if (static_cast<uint64_t>(st.st_size) < offset) {
+    throw Error(ErrorCode::kFailedPrecondition, path.string(),
+                "holds " + std::to_string(st.st_size) + " bytes, fewer than the " +
+                    std::to_string(offset) + " already recorded");
+  }
+  uint64_t at = offset;
+  while (!bytes.empty()) {
+    const ssize_t n = ::pwrite(fd.get(), bytes.data(), bytes.size(), static_cast<off_t>(at));
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      ThrowErrno(path, "write failed", errno);
+    }
+    bytes.remove_prefix(static_cast<size_t>(n));
+    at += static_cast<uint64_t>(n);
+  }
+  if (::ftruncate(fd.get(), static_cast<off_t>(at)) != 0) {
+    ThrowErrno(path, "cannot be cut to its length", errno);
+  }
+  if (::fdatasync(fd.get()) != 0) ThrowErrno(path, "cannot be synced", errno);
+  if (::close(fd.Release()) != 0) ThrowErrno(path, "write failed on close", errno);
+  if (!existed) FsyncDir(path.parent_path());
+}
+
 void CreateDirectoryDurably(const std::filesystem::path& dir) {
   if (::mkdir(dir.c_str(), 0755) == 0) {
     FsyncDir(dir.parent_path());

@@ -33,6 +33,13 @@ void WriteFileDurably(const std::filesystem::path& path, std::string_view bytes)
 void WriteFilesDurably(const std::filesystem::path& dir,
                        const std::vector<std::pair<std::string, std::string_view>>& files);
 
+// Writes `bytes` at `offset` into `path` (created if missing), cuts the file at offset + size
+// (so a tail left by an earlier, interrupted write goes) and fdatasyncs it (a new file's folder
+// too). For records that grow by appending, with their length kept elsewhere. A file shorter
+// than `offset` is an Error naming `path` (kFailedPrecondition): the bytes before would be a
+// hole.
+void WriteFileAtDurably(const std::filesystem::path& path, uint64_t offset, std::string_view bytes);
+
 // Creates `dir` if missing (its parent must exist) and then fsyncs the parent, so the new entry
 // survives a crash. Error names `dir`.
 void CreateDirectoryDurably(const std::filesystem::path& dir);

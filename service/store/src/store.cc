@@ -1228,6 +1228,19 @@ void Store::WriteArtefacts(const std::string& owner,
   internal::WriteFilesDurably(ArtefactPath(owner, files[0].first).parent_path(), files);
 }
 
+void Store::WriteArtefactAt(const std::string& owner, const std::string& name, uint64_t offset,
+                            std::string_view bytes) {
+  const std::filesystem::path path = ArtefactPath(owner, name);
+  if (!IsWorkpieceOwner(owner)) {
+    std::lock_guard lock(impl_->mu);
+    if (!impl_->JobExists(owner)) {
+      throw Error(ErrorCode::kNotFound, "jobId", "no job " + Quoted(owner));
+    }
+  }
+  internal::CreateDirectoryDurably(path.parent_path());
+  internal::WriteFileAtDurably(path, offset, bytes);
+}
+
 std::optional<std::string> Store::ReadArtefact(const std::string& owner, const std::string& name) {
   return internal::ReadWholeFile(ArtefactPath(owner, name));
 }

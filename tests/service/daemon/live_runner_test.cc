@@ -7,11 +7,13 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 #include <spdlog/spdlog.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
 #include <filesystem>
+#include <fstream>
 #include <mutex>
 #include <thread>
 
@@ -190,6 +192,9 @@ class LiveRunnerTest : public ::testing::Test {
   std::optional<std::string> Artefact(const std::string& name) {
     return daemon_->store().ReadArtefact(job_id_, name);
   }
+  fs::path ArtefactPath(const std::string& name) const {
+    return daemon_->store().ArtefactPath(job_id_, name);
+  }
   static std::string Field(const std::string& json, const std::string& key) {
     const size_t at = json.find("\"" + key + "\": ");
     if (at == std::string::npos) return "";
@@ -225,10 +230,14 @@ TEST_F(LiveRunnerTest, CheckpointsTheRecordWhileRunningAndCompletesItAtStop) {
     const auto j = Artefact("live.json");
     return j && Field(*j, "updates") != "0";
   }));
-  // A checkpoint is whole: its sizes and update count are those of the files beside it.
+  // A checkpoint is whole: its sizes and update count are those of the files beside it (of
+  // live.csv, its first live_csv_bytes: the writer may have appended more since).
   const std::string json = *Artefact("live.json");
-  const std::string csv = *Artefact("live.csv");
+  const std::string csv_now = *Artefact("live.csv");
   const std::string d = *Artefact("as_ground_d.f32");
+  const size_t csv_bytes = std::stoull(Field(json, "live_csv_bytes"));
+  ASSERT_GE(csv_now.size(), csv_bytes);
+  const std::string csv = csv_now.substr(0, csv_bytes);
   EXPECT_EQ(Field(json, "state"), "running");
   EXPECT_EQ(Field(json, "job_id"), job_id_);
   EXPECT_EQ(Field(json, "run"), "1");
@@ -236,12 +245,24 @@ TEST_F(LiveRunnerTest, CheckpointsTheRecordWhileRunningAndCompletesItAtStop) {
   EXPECT_GE(updates, 1u);
   EXPECT_LE(updates, 40u);
   EXPECT_EQ(Lines(csv), updates + 1);
-  EXPECT_EQ(Field(json, "live_csv_bytes"), std::to_string(csv.size()));
+  EXPECT_EQ(csv.back(), '\n');
   EXPECT_EQ(d.size(), model_->size() * sizeof(float));
   EXPECT_EQ(Field(json, "as_ground_d_f32_bytes"), std::to_string(d.size()));
   EXPECT_EQ(Field(json, "surfels"), std::to_string(model_->size()));
+  // From the second checkpoint on, live.csv grows in place: appended, not written anew (the
+  // cost of a checkpoint does not grow with the run). A tail past the record, as a crash
+  // between the lines and their live.json leaves it, is cut by the next checkpoint.
+  struct stat before {};
+  ASSERT_EQ(::stat(ArtefactPath("live.csv").c_str(), &before), 0);
+  {
+    std::ofstream torn(ArtefactPath("live.csv"), std::ios::app | std::ios::binary);
+    torn << "999999,torn";
+  }
   Play(40, points_.size(), seq);
   const v1::LiveState end = runner.Stop();
+  struct stat after {};
+  ASSERT_EQ(::stat(ArtefactPath("live.csv").c_str(), &after), 0);
+  EXPECT_EQ(after.st_ino, before.st_ino) << "live.csv was replaced, not appended to";
   EXPECT_FALSE(end.running());
   EXPECT_EQ(end.updates(), points_.size());
   EXPECT_EQ(end.samples_dropped(), 0u);
@@ -252,6 +273,8 @@ TEST_F(LiveRunnerTest, CheckpointsTheRecordWhileRunningAndCompletesItAtStop) {
   EXPECT_EQ(Field(final_json, "updates"), std::to_string(points_.size()));
   const std::string final_csv = *Artefact("live.csv");
   EXPECT_EQ(Lines(final_csv), points_.size() + 1);
+  EXPECT_EQ(final_csv.find("torn"), std::string::npos);
+  EXPECT_EQ(Field(final_json, "live_csv_bytes"), std::to_string(final_csv.size()));
   EXPECT_EQ(final_csv.compare(0, csv.size(), csv), 0)
       << "a checkpoint's lines are kept as they were";
   EXPECT_EQ(Artefact("as_ground_d.f32")->size(), model_->size() * sizeof(float));
@@ -266,6 +289,11 @@ TEST_F(LiveRunnerTest, StartingAgainKeepsThePreviousRunsRecord) {
   runner.Stop();
   const std::string json1 = *Artefact("live.json"), csv1 = *Artefact("live.csv"),
                     d1 = *Artefact("as_ground_d.f32");
+  {
+    // As a crash after lines but before their live.json leaves it: not part of run 1's record.
+    std::ofstream torn(ArtefactPath("live.csv"), std::ios::app | std::ios::binary);
+    torn << "31,torn";
+  }
   StartRun();
   EXPECT_EQ(*Artefact("live-1.json"), json1);
   EXPECT_EQ(*Artefact("live-1.csv"), csv1);

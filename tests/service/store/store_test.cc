@@ -581,6 +581,33 @@ TEST_F(JobStore, WritesArtefactsAtomicallyBesideTheDatabase) {
   EXPECT_TRUE(Temporaries().empty());
 }
 
+// The live record's live.csv grows by appending at the length its live.json gave: the bytes
+// go at the offset, anything past them is cut, and a file shorter than the offset is refused
+// (the record it continues is gone), never padded with a hole.
+TEST_F(JobStore, WritesAnArtefactAtAnOffsetCuttingWhatLiesPastIt) {
+  const std::string id = store().CreateJob(MakeJob("r"), "p").id;
+  store().WriteArtefactAt(id, "live.csv", 0, "header\n");  // a new file, in a new folder
+  EXPECT_EQ(store().ReadArtefact(id, "live.csv"), "header\n");
+  store().WriteArtefactAt(id, "live.csv", 7, "1,a\n");
+  EXPECT_EQ(store().ReadArtefact(id, "live.csv"), "header\n1,a\n");
+  {
+    std::ofstream torn(store().ArtefactPath(id, "live.csv"), std::ios::app | std::ios::binary);
+    torn << "2,to";  // an interrupted write
+  }
+  store().WriteArtefactAt(id, "live.csv", 11, "2,b\n3,c\n");
+  EXPECT_EQ(store().ReadArtefact(id, "live.csv"), "header\n1,a\n2,b\n3,c\n");
+  store().WriteArtefactAt(id, "live.csv", 11, "");  // back to a shorter record
+  EXPECT_EQ(store().ReadArtefact(id, "live.csv"), "header\n1,a\n");
+  ExpectError(ErrorCode::kFailedPrecondition, store().ArtefactPath(id, "live.csv").string(),
+              [&] { store().WriteArtefactAt(id, "live.csv", 40, "x"); });
+  EXPECT_EQ(store().ReadArtefact(id, "live.csv"), "header\n1,a\n");
+  ExpectError(ErrorCode::kNotFound, "jobId",
+              [&] { store().WriteArtefactAt("no-such-job", "live.csv", 0, "x"); });
+  ExpectError(ErrorCode::kInvalidArgument, "artefactName",
+              [&] { store().WriteArtefactAt(id, "../x", 0, "x"); });
+  EXPECT_TRUE(Temporaries().empty());
+}
+
 TEST_F(JobStore, RefusesArtefactNamesThatCouldLeaveTheJobsFolder) {
   const std::string id = store().CreateJob(MakeJob("r"), "p").id;
   for (const std::string& name : std::vector<std::string>{

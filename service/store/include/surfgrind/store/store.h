@@ -257,6 +257,12 @@ class Store {
   // that they exist only after this returns.
   void WriteArtefacts(const std::string& owner,
                       const std::vector<std::pair<std::string, std::string_view>>& files);
+  // Writes `bytes` at `offset` into one artefact (created if missing), cuts it there and syncs
+  // it: for a record that grows by appending (the live mode's live.csv), whose valid length
+  // the caller keeps in another artefact written after this returns. A tail past `offset` (an
+  // interrupted earlier write) is cut; an artefact shorter than `offset` is kFailedPrecondition.
+  void WriteArtefactAt(const std::string& owner, const std::string& name, uint64_t offset,
+                       std::string_view bytes);
   // nullopt if there is no such artefact.
   std::optional<std::string> ReadArtefact(const std::string& owner, const std::string& name);
   // Where the artefact is (or would be), for streaming it or for writers of their own (which
