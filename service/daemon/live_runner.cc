@@ -424,7 +424,19 @@ void LiveRunner::WriteRecord(const Checkpoint& c, bool complete) {
         job_id_,
         {{"as_ground_d.f32", d}, {"live.csv", csv_unwritten_}, {"live.json", std::string(json)}});
   } else {
-    store_.WriteArtefactAt(job_id_, "live.csv", csv_durable_, csv_unwritten_);
+    try {
+      store_.WriteArtefactAt(job_id_, "live.csv", csv_durable_, csv_unwritten_);
+    } catch (const Error& e) {
+      if (e.code() != ErrorCode::kFailedPrecondition) throw;
+      // live.csv lost what it held (removed or cut by someone else): start it again with the
+      // lines not yet written, rather than failing every checkpoint from now on.
+      spdlog::warn("live mode: {}; live.csv of job {} starts again with the lines not yet written",
+                   e.what(), job_id_);
+      csv_unwritten_.insert(0, kCsvHeader);
+      csv_durable_ = 0;
+      WriteRecord(c, complete);
+      return;
+    }
     store_.WriteArtefacts(job_id_, {{"as_ground_d.f32", d}, {"live.json", std::string(json)}});
   }
   csv_durable_ = csv_bytes;

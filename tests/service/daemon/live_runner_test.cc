@@ -281,6 +281,30 @@ TEST_F(LiveRunnerTest, CheckpointsTheRecordWhileRunningAndCompletesItAtStop) {
   EXPECT_TRUE(end.alerts().empty()) << end.alerts(0).what();
 }
 
+// live.csv removed under a running record (by hand, or a store tool): the next checkpoint
+// starts it again with a header and the lines it had not written, instead of failing every
+// checkpoint from then on.
+TEST_F(LiveRunnerTest, ACsvRemovedWhileRunningStartsAgainInsteadOfFailingEveryCheckpoint) {
+  LiveRunner& runner = MakeRunner();
+  StartRun();
+  uint64_t seq = 1;
+  Play(0, 20, seq);
+  // Every update so far checkpointed (every 50 ms here), so nothing is being written now.
+  ASSERT_TRUE(WaitFor([&] {
+    const auto j = Artefact("live.json");
+    return j && Field(*j, "updates") == "20";
+  }));
+  const uint64_t lost = 20;
+  ASSERT_TRUE(fs::remove(ArtefactPath("live.csv")));
+  Play(20, points_.size(), seq);
+  runner.Stop();
+  EXPECT_EQ(runner.checkpoint_failures(), 0u);
+  const std::string csv = *Artefact("live.csv");
+  EXPECT_EQ(csv.rfind("update,unix_ms,", 0), 0u) << csv.substr(0, 80);
+  EXPECT_EQ(Lines(csv), points_.size() - lost + 1) << "the header and the lines after the loss";
+  EXPECT_EQ(Field(*Artefact("live.json"), "live_csv_bytes"), std::to_string(csv.size()));
+}
+
 TEST_F(LiveRunnerTest, StartingAgainKeepsThePreviousRunsRecord) {
   LiveRunner& runner = MakeRunner();
   uint64_t seq = 1;
