@@ -588,6 +588,15 @@ struct Store::Impl {
     return q.Step();
   }
 
+  // Before an artefact is written: a job owner must exist (kNotFound "jobId"), so that no job
+  // artefact is written that retention could not find; a workpiece's files may come before its
+  // record.
+  void RequireArtefactOwner(const std::string& owner) {
+    if (IsWorkpieceOwner(owner)) return;
+    std::lock_guard guard(mu);
+    if (!JobExists(owner)) throw Error(ErrorCode::kNotFound, "jobId", "no job " + Quoted(owner));
+  }
+
   // After an UPDATE ... WHERE state IN (1, 2) changed nothing: says why.
   [[noreturn]] void ThrowNotChangeable(const std::string& id, const char* change) {
     Query q(job_state);
@@ -1203,12 +1212,7 @@ std::filesystem::path Store::ArtefactPath(const std::string& owner, const std::s
 std::filesystem::path Store::WriteArtefact(const std::string& owner, const std::string& name,
                                            std::string_view bytes) {
   const std::filesystem::path path = ArtefactPath(owner, name);
-  if (!IsWorkpieceOwner(owner)) {
-    std::lock_guard lock(impl_->mu);
-    if (!impl_->JobExists(owner)) {
-      throw Error(ErrorCode::kNotFound, "jobId", "no job " + Quoted(owner));
-    }
-  }
+  impl_->RequireArtefactOwner(owner);
   // The file work runs unlocked: a large artefact's fsync must not stall every other call.
   internal::CreateDirectoryDurably(path.parent_path());
   internal::WriteFileDurably(path, bytes);
@@ -1219,24 +1223,14 @@ void Store::WriteArtefacts(const std::string& owner,
                            const std::vector<std::pair<std::string, std::string_view>>& files) {
   if (files.empty()) return;
   for (const auto& f : files) ArtefactPath(owner, f.first);  // checks every name first
-  if (!IsWorkpieceOwner(owner)) {
-    std::lock_guard lock(impl_->mu);
-    if (!impl_->JobExists(owner)) {
-      throw Error(ErrorCode::kNotFound, "jobId", "no job " + Quoted(owner));
-    }
-  }
+  impl_->RequireArtefactOwner(owner);
   internal::WriteFilesDurably(ArtefactPath(owner, files[0].first).parent_path(), files);
 }
 
 void Store::WriteArtefactAt(const std::string& owner, const std::string& name, uint64_t offset,
                             std::string_view bytes) {
   const std::filesystem::path path = ArtefactPath(owner, name);
-  if (!IsWorkpieceOwner(owner)) {
-    std::lock_guard lock(impl_->mu);
-    if (!impl_->JobExists(owner)) {
-      throw Error(ErrorCode::kNotFound, "jobId", "no job " + Quoted(owner));
-    }
-  }
+  impl_->RequireArtefactOwner(owner);
   internal::CreateDirectoryDurably(path.parent_path());
   internal::WriteFileAtDurably(path, offset, bytes);
 }
