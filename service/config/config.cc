@@ -36,7 +36,10 @@ constexpr IntRange kMaxAgeDays{0, 36500};
 constexpr IntRange kMaxProgramPoints{1, 100000000};
 constexpr IntRange kMaxUploadMib{1, 16384};
 constexpr IntRange kPort{0, 65535};
-constexpr IntRange kBaseId{0, 0x7F8};  // an 11-bit block of 8: base_id + 7 <= 0x7FF
+constexpr IntRange kBaseId{0, 0x7F8};               // an 11-bit block of 8: base_id + 7 <= 0x7FF
+constexpr IntRange kExtendedBaseId{0, 0x1FFFFFF8};  // a 29-bit block of 8
+constexpr IntRange kMaxCounterStep{1, 127};  // FrameLayout's: beyond half the counter's range,
+                                             // a step forward and one back blur
 // Keys whose limits are a driver's own (PollerConfig, BlockConfig, HandshakeServerConfig::
 // Validate, which Validate runs and whose messages name the key): read as any int, so that the
 // limit lives in one place and a value that does not fit an int is still refused, not cut.
@@ -68,6 +71,8 @@ const std::vector<TableSpec>& Tables() {
         "remote_port",
         "channel",
         "base_id",
+        "extended_ids",
+        "max_counter_step",
         "file",
         "host",
         "port",
@@ -630,7 +635,9 @@ void CheckKeys(const DaemonConfig& c) {
   CheckOneOf(o.Where("cell_link.kind"), c.cell_link_kind, kCellLinkKinds);
   CheckRange(o.Where("cell_link.local_port"), c.cell_link_local_port, kPort);
   CheckRange(o.Where("cell_link.remote_port"), c.cell_link_remote_port, kPort);
-  CheckRange(o.Where("cell_link.base_id"), c.cell_link_base_id, kBaseId);
+  CheckRange(o.Where("cell_link.base_id"), c.cell_link_base_id,
+             c.cell_link_extended_ids ? kExtendedBaseId : kBaseId);
+  CheckRange(o.Where("cell_link.max_counter_step"), c.cell_link_max_counter_step, kMaxCounterStep);
   if (c.cell_link_base_id % 8 != 0) {
     ThrowInvalid(o.Where("cell_link.base_id"),
                  "must be a multiple of 8 (the block of 8 ids shares one filter), got " +
@@ -688,7 +695,12 @@ void CheckCellLink(const DaemonConfig& c) {
   if (!socketcan && !loopback) {
     unused(c.cell_link_channel != d.cell_link_channel, "cell_link.channel");
   }
-  if (!can) unused(c.cell_link_base_id != d.cell_link_base_id, "cell_link.base_id");
+  if (!can) {
+    unused(c.cell_link_base_id != d.cell_link_base_id, "cell_link.base_id");
+    unused(c.cell_link_extended_ids != d.cell_link_extended_ids, "cell_link.extended_ids");
+    unused(c.cell_link_max_counter_step != d.cell_link_max_counter_step,
+           "cell_link.max_counter_step");
+  }
   if (replay) {
     if (c.cell_link_file.empty()) {
       ThrowInvalid(o.Where("cell_link.file"),
@@ -909,7 +921,9 @@ DaemonConfig ParseConfig(std::string_view toml_text, const std::string& source_n
   r.String(t, "cell_link", "remote_address", c.cell_link_remote_address);
   r.Int(t, "cell_link", "remote_port", kPort, c.cell_link_remote_port);
   r.String(t, "cell_link", "channel", c.cell_link_channel);
-  r.Int(t, "cell_link", "base_id", kBaseId, c.cell_link_base_id);
+  r.Int(t, "cell_link", "base_id", kDriverInt, c.cell_link_base_id);  // range: by extended_ids
+  r.Bool(t, "cell_link", "extended_ids", c.cell_link_extended_ids);
+  r.Int(t, "cell_link", "max_counter_step", kDriverInt, c.cell_link_max_counter_step);
   r.Path(t, "cell_link", "file", c.cell_link_file);
   r.String(t, "cell_link", "host", c.cell_link_host);
   r.Int(t, "cell_link", "port", kDriverInt, c.cell_link_port);
@@ -1191,6 +1205,8 @@ std::string ToToml(const DaemonConfig& c, bool redact_tokens) {
   char hex[16];
   std::snprintf(hex, sizeof hex, "0x%llX", static_cast<unsigned long long>(c.cell_link_base_id));
   line("cell_link.base_id", hex);
+  line("cell_link.extended_ids", flag(c.cell_link_extended_ids));
+  line("cell_link.max_counter_step", num(c.cell_link_max_counter_step));
   // %.17g: the printed number reads back as the same double, and always as a TOML float.
   const auto real = [](double v) {
     char buf[32];

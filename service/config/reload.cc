@@ -64,6 +64,8 @@ const std::vector<KeyRule>& Rules() {
       Member<&DaemonConfig::cell_link_remote_port>("cell_link.remote_port", false),
       Member<&DaemonConfig::cell_link_channel>("cell_link.channel", false),
       Member<&DaemonConfig::cell_link_base_id>("cell_link.base_id", false),
+      Member<&DaemonConfig::cell_link_extended_ids>("cell_link.extended_ids", false),
+      Member<&DaemonConfig::cell_link_max_counter_step>("cell_link.max_counter_step", false),
       Member<&DaemonConfig::cell_link_file>("cell_link.file", false),
       Member<&DaemonConfig::cell_link_host>("cell_link.host", false),
       Member<&DaemonConfig::cell_link_port>("cell_link.port", false),

@@ -37,6 +37,8 @@ drivers::can::CanLinkConfig CanLinkConfigOf(const config::DaemonConfig& c) {
   l.bus.remote_port = static_cast<std::uint16_t>(c.cell_link_remote_port);
   l.bus.log_file = c.cell_link_file;
   l.layout.base_id = static_cast<std::uint32_t>(c.cell_link_base_id);
+  l.layout.extended = c.cell_link_extended_ids;
+  l.layout.max_counter_step = c.cell_link_max_counter_step;
   return l;
 }
 

@@ -68,6 +68,7 @@ struct Options {
   double lead_in_ms = 300;               // heartbeats only, before the first sample
   unsigned seed = 1;
   uint32_t base_id = 0x120;
+  bool extended_ids = false;
   bool fd = false;
   std::string mount = "part_on_robot";
   std::string x_tw, x_bc, x_bw, x_tc;  // "x,y,z,qw,qx,qy,qz"; empty: identity
@@ -137,6 +138,7 @@ class Rig {
   Rig(const Options& o, std::unique_ptr<can::CanBus> bus, rig::ModbusRobotServer* modbus = nullptr)
       : o_(o), bus_(std::move(bus)), modbus_(modbus), rng_(o.seed) {
     layout_.base_id = o.base_id;
+    layout_.extended = o.extended_ids;
     layout_.Validate();
   }
 
@@ -322,6 +324,8 @@ int main(int argc, char** argv) {
   app.add_option("--seed", o.seed, "the noise and dropout generator's seed")->capture_default_str();
   app.add_option("--base-id", o.base_id, "the frame block's base id (cell_link.base_id)")
       ->capture_default_str();
+  app.add_flag("--extended-ids", o.extended_ids,
+               "send the block with 29-bit ids (cell_link.extended_ids)");
   app.add_flag("--fd", o.fd, "send the pose as one CAN FD frame instead of four classic ones");
   app.add_option("--mount", o.mount, "part_on_robot or wheel_on_robot (calibration.mount)")
       ->capture_default_str();

@@ -63,10 +63,15 @@ class RigCell(unittest.TestCase):
     def test_rig_as_the_plc_releases_and_the_daemon_follows_the_play_by_itself(self):
         daemon_udp = h.free_port()
         rig_udp = h.free_port(avoid=(daemon_udp,))
+        # The frame block on 29-bit ids at a base past 11 bits, as a cell with extended ids
+        # has it: the daemon's [cell_link] and the rig's flags must agree.
+        base_id = 0x18FF0000
         d = self.start_daemon("plc", (
             "[cell_link]\n" 'kind = "cannelloni"\n' 'local_address = "127.0.0.1"\n'
-            "local_port = %d\n" 'remote_address = "127.0.0.1"\n' "remote_port = %d\n\n"
-            "[modbus_server]\n" "enabled = true\n" "port = 0\n" % (daemon_udp, rig_udp)))
+            "local_port = %d\n" 'remote_address = "127.0.0.1"\n' "remote_port = %d\n"
+            "extended_ids = true\n" "base_id = 0x%X\n\n"
+            "[modbus_server]\n" "enabled = true\n" "port = 0\n"
+            % (daemon_udp, rig_udp, base_id)))
         try:
             self.assertIsNotNone(d.plc_port, d.port_line)
             s = d.stubs()
@@ -76,7 +81,7 @@ class RigCell(unittest.TestCase):
                 [RIG, "--plc-server", "127.0.0.1:%d" % d.plc_port, "--plc-program", "3",
                  "--job", self.job_file, "--local-address", "127.0.0.1",
                  "--local-port", str(rig_udp), "--remote", "127.0.0.1:%d" % daemon_udp,
-                 "--force-scale", "1.1"],
+                 "--extended-ids", "--base-id", str(base_id), "--force-scale", "1.1"],
                 capture_output=True, text=True, timeout=300)
             self.assertEqual(rig.returncode, 0, "expected the rig's cycle to finish:\n%s\n%s"
                              % (rig.stdout, rig.stderr))

@@ -112,6 +112,8 @@ const std::vector<std::pair<std::string, bool>> kDocumentedKeys = {
     {"cell_link.remote_port", false},
     {"cell_link.channel", false},
     {"cell_link.base_id", false},
+    {"cell_link.extended_ids", false},
+    {"cell_link.max_counter_step", false},
     {"cell_link.file", false},
     {"cell_link.host", false},
     {"cell_link.port", false},
@@ -192,7 +194,9 @@ DaemonConfig EveryKeySet() {
   c.cell_link_local_port = 20000;
   c.cell_link_remote_address = "127.0.0.2";
   c.cell_link_remote_port = 20001;
-  c.cell_link_base_id = 0x7F8;
+  c.cell_link_base_id = 0x1FFFFFF8;  // the last block of 29-bit ids
+  c.cell_link_extended_ids = true;
+  c.cell_link_max_counter_step = 40;
   c.calibration_x_tw = {0.1, -2.5, 300.25, 0.7071067811865476, 0.0, 0.7071067811865476, 0.0};
   c.calibration_x_bc = {1200, 0, 450, 0, 1, 0, 0};
   // The PLC's handshake server on every interface (allowed by allow_insecure_remote).
@@ -217,6 +221,8 @@ DaemonConfig WithoutCannelloni(DaemonConfig c) {
   c.cell_link_remote_address = d.cell_link_remote_address;
   c.cell_link_remote_port = d.cell_link_remote_port;
   c.cell_link_base_id = d.cell_link_base_id;
+  c.cell_link_extended_ids = d.cell_link_extended_ids;
+  c.cell_link_max_counter_step = d.cell_link_max_counter_step;
   return c;
 }
 
@@ -670,6 +676,16 @@ INSTANTIATE_TEST_SUITE_P(
                 "must be a multiple of 8 (the block of 8 ids shares one filter), got 289"},
         BadCase{"CellLinkBaseIdBeyond11Bits", "[cell_link]\nbase_id = 0x800\n",
                 "surfgrindd.toml: cell_link.base_id", "must be <= 2040, got 2048"},
+        BadCase{"CellLinkBaseIdBeyond29Bits",
+                "[cell_link]\nkind = \"loopback\"\nchannel = \"c\"\nextended_ids = true\n"
+                "base_id = 0x20000000\n",
+                "surfgrindd.toml: cell_link.base_id", "must be <= 536870904, got 536870912"},
+        BadCase{"CellLinkCounterStepZero",
+                "[cell_link]\nkind = \"loopback\"\nchannel = \"c\"\nmax_counter_step = 0\n",
+                "surfgrindd.toml: cell_link.max_counter_step", "must be >= 1, got 0"},
+        BadCase{"CellLinkCounterStepPastHalfTheCounter",
+                "[cell_link]\nkind = \"loopback\"\nchannel = \"c\"\nmax_counter_step = 128\n",
+                "surfgrindd.toml: cell_link.max_counter_step", "must be <= 127, got 128"},
         BadCase{"CannelloniWithoutPeer", "[cell_link]\nkind = \"cannelloni\"\nremote_port = 9\n",
                 "surfgrindd.toml: cell_link.remote_address",
                 "is empty but cell_link.kind is \"cannelloni\"; name the peer's IPv4 address"},
@@ -776,6 +792,9 @@ INSTANTIATE_TEST_SUITE_P(
                 "is set but cell_link.kind = \"modbus-tcp\" does not use it"},
         BadCase{"CanBaseIdUnderModbus", ModbusToml("base_id = 0x200\n"),
                 "surfgrindd.toml: cell_link.base_id",
+                "is set but cell_link.kind = \"modbus-tcp\" does not use it"},
+        BadCase{"CanLayoutKeysUnderModbus", ModbusToml("extended_ids = true\n"),
+                "surfgrindd.toml: cell_link.extended_ids",
                 "is set but cell_link.kind = \"modbus-tcp\" does not use it"},
         BadCase{"CannelloniPeerUnderModbus", ModbusToml("remote_port = 9\n"),
                 "surfgrindd.toml: cell_link.remote_port",
@@ -1091,10 +1110,19 @@ TEST(DaemonConfig, CellLinkAndCalibrationAreReadAsWritten) {
   EXPECT_EQ(c.cell_link_remote_address, "127.0.0.1");
   EXPECT_EQ(c.cell_link_remote_port, 20001);
   EXPECT_EQ(c.cell_link_base_id, 0x200);
+  EXPECT_FALSE(c.cell_link_extended_ids);
+  EXPECT_EQ(c.cell_link_max_counter_step, 15);
   EXPECT_EQ(c.calibration_mount, "wheel_on_robot");
   EXPECT_EQ(c.calibration_x_bw, (DaemonConfig::Transform{100, 0, -5.5, 0, 0, 0, 1}));
   EXPECT_EQ(c.calibration_x_tc[3], 0.70710678);  // within 1e-3 of unit: taken as written
   EXPECT_EQ(c.calibration_x_tw, DaemonConfig::kIdentity);
+  // 29-bit ids: a base past 11 bits is then fine, and the counter step as given.
+  const DaemonConfig x = ParseAndValidate(
+      "[cell_link]\nkind = \"loopback\"\nchannel = \"cell\"\nextended_ids = true\n"
+      "base_id = 0x18FF0000\nmax_counter_step = 3\n");
+  EXPECT_TRUE(x.cell_link_extended_ids);
+  EXPECT_EQ(x.cell_link_base_id, 0x18FF0000);
+  EXPECT_EQ(x.cell_link_max_counter_step, 3);
   // The defaults: no cell link, the part on the robot, identity transforms, base 0x120.
   const DaemonConfig d;
   EXPECT_EQ(d.cell_link_kind, "");
@@ -1392,7 +1420,11 @@ TEST(ConfigReload, EachChangedKeyIsClassifiedAsDocumented) {
     }
     if (key == "cell_link.remote_port") one.cell_link_remote_port = every.cell_link_remote_port;
     if (key == "cell_link.channel") one.cell_link_channel = other.cell_link_channel;
-    if (key == "cell_link.base_id") one.cell_link_base_id = every.cell_link_base_id;
+    if (key == "cell_link.base_id") one.cell_link_base_id = 0x7F8;  // 11-bit: alone, valid
+    if (key == "cell_link.extended_ids") one.cell_link_extended_ids = true;
+    if (key == "cell_link.max_counter_step") {
+      one.cell_link_max_counter_step = every.cell_link_max_counter_step;
+    }
     const DaemonConfig tcp = EveryModbusTcpKeySet(), rtu = EveryModbusRtuKeySet();
     if (key == "cell_link.file") one.cell_link_file = EveryReplayKeySet().cell_link_file;
     if (key == "cell_link.host") one.cell_link_host = tcp.cell_link_host;

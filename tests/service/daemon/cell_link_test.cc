@@ -230,6 +230,41 @@ TEST_F(CellLinkTest, LoopbackCanLinkArmsOnTheHeartbeatAndCountsABadCounter) {
   EXPECT_EQ(link->health().detail.rfind("the cell's heartbeat is stale", 0), 0u);
 }
 
+// [cell_link] extended_ids and max_counter_step reach the link's frame layout: the block on 29-bit
+// ids (an 11-bit frame is not the cell's), and a counter step past 3 is a broken stream where the
+// default (15) would count lost messages.
+TEST_F(CellLinkTest, LoopbackCanLinkTakesExtendedIdsAndTheCounterStepFromTheConfig) {
+  config::DaemonConfig c;
+  c.cell_link_kind = "loopback";
+  c.cell_link_channel = "cell_link_test_ext_" + std::to_string(::getpid());
+  c.cell_link_extended_ids = true;
+  c.cell_link_base_id = 0x18FF0000;
+  c.cell_link_max_counter_step = 3;
+  config::Validate(c);
+  const auto link = CellLinkRunner::Open(c);
+  drivers::can::LoopbackBus cell(c.cell_link_channel);
+  auto extended = [](std::uint32_t id, std::vector<std::uint8_t> bytes) {
+    drivers::can::CanFrame f = Frame(id, std::move(bytes));
+    f.extended = true;
+    return f;
+  };
+  // Force frames (offset 0: counter, Fz in 0.01 N little endian, Fx and Fy not available).
+  cell.Send(Frame(0x120, {0, 0xD2, 0x04, 0x00, 0x80, 0x00, 0x80}));  // 11-bit: not the block
+  cell.Send(extended(0x18FF0000, {0, 0xD2, 0x04, 0x00, 0x80, 0x00, 0x80}));  // 12.34 N
+  cell.Send(extended(0x18FF0000, {3, 0x2E, 0x16, 0x00, 0x80, 0x00, 0x80}));  // 56.78 N, 2 lost
+  ASSERT_TRUE(WaitUntil([&] { return Counter(link->health(), "forces") == 2; }));
+  EXPECT_EQ(Counter(link->health(), "lost_messages"), 2u);
+  // The bus delivers all three; the decoder took the 11-bit one for nothing (had it been the
+  // force, the extended counter 0 after it would be a repeat).
+  EXPECT_EQ(Counter(link->health(), "frames"), 3u);
+  EXPECT_EQ(Counter(link->health(), "bad_counter"), 0u);
+  EXPECT_NEAR(link->forces()->LatestForce()->normal_n, 56.78, 1e-9);
+  cell.Send(extended(0x18FF0000, {7, 0x64, 0x00, 0x00, 0x80, 0x00, 0x80}));  // a step of 4
+  ASSERT_TRUE(WaitUntil([&] { return Counter(link->health(), "bad_counter") == 1; }));
+  EXPECT_EQ(Counter(link->health(), "forces"), 2u);
+  EXPECT_NEAR(link->forces()->LatestForce()->normal_n, 56.78, 1e-9);
+}
+
 TEST_F(CellLinkTest, ReplayPlaysTheCandumpLog) {
   const fs::path dir = TempDir("replay");
   const fs::path log = dir / "cell.log";

@@ -146,9 +146,13 @@ struct DaemonConfig {
                                          // datagrams from anyone else are dropped
   int cell_link_remote_port = 0;         // remote_port: cannelloni, the peer's port (1..65535)
   std::string cell_link_channel;  // channel: socketcan, the interface ("can0"); loopback, the bus
-  int64_t cell_link_base_id = 0x120;  // base_id: the CAN kinds, the first id of the block of 8 (a
-                                      // multiple of 8, base_id + 7 <= 0x7FF); 0x120 as
-                                      // FrameLayout's
+  int64_t cell_link_base_id = 0x120;    // base_id: the CAN kinds, the first id of the block of 8 (a
+                                        // multiple of 8, base_id + 7 <= 0x7FF, or <= 0x1FFFFFFF
+                                        // with extended_ids); 0x120 as FrameLayout's
+  bool cell_link_extended_ids = false;  // extended_ids: the CAN kinds, the block's ids are 29-bit
+  int cell_link_max_counter_step = 15;  // max_counter_step: the CAN kinds, the largest rolling-
+                                        // counter step taken as lost messages, not a broken
+                                        // stream (1..127; FrameLayout's)
   std::filesystem::path cell_link_file;  // file: replay, the candump -L log, played once in its
                                          // recorded timing
 
