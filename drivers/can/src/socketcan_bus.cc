@@ -244,12 +244,14 @@ std::optional<CanFrame> SocketCanBus::Receive(std::chrono::milliseconds timeout)
       ++counters_.dropped;
       continue;
     }
+    bool kernel_time = false;
     for (cmsghdr* c = CMSG_FIRSTHDR(&msg); c != nullptr; c = CMSG_NXTHDR(&msg, c)) {
       if (c->cmsg_level != SOL_SOCKET) continue;
       if (c->cmsg_type == SO_TIMESTAMP) {
         timeval tv;
         std::memcpy(&tv, CMSG_DATA(c), sizeof tv);
         frame.timestamp = std::chrono::seconds(tv.tv_sec) + std::chrono::microseconds(tv.tv_usec);
+        kernel_time = true;
       } else if (c->cmsg_type == SO_RXQ_OVFL) {
         std::uint32_t drops;
         std::memcpy(&drops, CMSG_DATA(c), sizeof drops);
@@ -260,6 +262,8 @@ std::optional<CanFrame> SocketCanBus::Receive(std::chrono::milliseconds timeout)
         counters_.dropped += added;
       }
     }
+    // No stamp (SO_TIMESTAMP refused, or the control data cut): CanLink stamps it when read.
+    if (!kernel_time) ++counters_.no_kernel_timestamp;
     ++counters_.rx_frames;
     if (frame.error) {
       TrackErrorFrame(frame, state_, counters_);

@@ -637,6 +637,7 @@ TEST(SocketCanBus, TwoSocketsOnVcan0ExchangeFramesWithKernelTimestamps) {
   EXPECT_TRUE(got->extended);
   EXPECT_FALSE(a->Receive(milliseconds(0)));  // not its own
   EXPECT_EQ(b->state(), BusState::kErrorActive);
+  EXPECT_EQ(b->counters().no_kernel_timestamp, 0u);  // each frame had the kernel's stamp
 }
 
 TEST(SocketCanBus, CarriesFdFramesOnAnFdVcan0) {

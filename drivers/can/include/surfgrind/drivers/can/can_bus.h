@@ -49,8 +49,9 @@ struct CanBusCounters {
   std::uint64_t wrong_peer = 0;    // datagrams from a sender other than the configured remote
   std::uint64_t overflow = 0;      // frames lost to a full receive queue (or kernel drops)
   std::uint64_t tx_dropped = 0;    // sends that failed after being accepted (a datagram lost)
-  // cannelloni: datagrams the kernel gave no receive timestamp for, so their frames were stamped
-  // when read (later than they arrived if the reader woke late). Not a loss: not in `dropped`.
+  // cannelloni: datagrams, socketcan: frames the kernel gave no receive timestamp for, so their
+  // frames were stamped when read (later than they arrived if the reader woke late). Not a loss:
+  // not in `dropped`.
   std::uint64_t no_kernel_timestamp = 0;
 };
 
