@@ -159,6 +159,25 @@ TEST(ContactSolver, HalfSpaceSphereMatchesHertzUnderForceAndPositionControl) {
       100 * (fr.approach_mm / hz.delta - 1), 100 * (pr.force_n / force - 1), fr.iterations);
 }
 
+// The same on a grid whose cell count is odd (no multiple of the solver's four-lane passes):
+// force control against Hertz, p0 within 1 %, a within 2 %.
+TEST(ContactSolver, HalfSpaceSphereMatchesHertzOnAnOddGrid) {
+  const WheelSpec w = FlatWheel(ContactModel::kHalfSpace);
+  const double rs = 75, force = 20;
+  const HertzPoint hz = Hertz(force, rs, Estar(w));
+  const ContactGrid g = CenteredGrid(63, 61, 0.25, 0.25);  // the centre cell is (31, 30)
+  ContactSolver solver(w, g);
+  const auto h = SphereCap(g, rs);
+  const std::vector<uint8_t> mask(h.size(), 1);
+  std::vector<float> p(h.size());
+  const ContactResult fr = solver.SolveForce(h, mask, force, p);
+  ASSERT_TRUE(fr.converged);
+  EXPECT_NEAR(fr.force_n, force, 1e-6 * force);
+  EXPECT_NEAR(fr.max_pressure_mpa / hz.p0, 1, 0.01);
+  EXPECT_NEAR(ContactRadius(p, g, 31, 30) / hz.a, 1, 0.02);
+  EXPECT_NEAR(fr.approach_mm / hz.delta, 1, 0.01);
+}
+
 // Mid-width profile of a long cylinder contact: p0 and a against 2-D Hertz with the load per
 // length P' measured from the same profile.
 void CheckLineContact(ContactModel model, double thickness) {
@@ -521,7 +540,8 @@ TEST(ContactSolver, ReportsNonConvergenceWithTheBestPressureSoFar) {
 // changes every step), the force changing, a strip of cells masked and unmasked, position and
 // force control interleaved. A stale or wrongly updated u would show as a different pressure.
 TEST(ContactSolver, WarmStartedSolvesAgreeWithColdOnesAsTheContactMoves) {
-  const ContactGrid g = CenteredGrid(64, 64, 0.25, 0.25);
+  // An odd grid: its cell count is no multiple of the solver's four-lane passes.
+  const ContactGrid g = CenteredGrid(63, 61, 0.25, 0.25);
   for (ContactModel model : {ContactModel::kHalfSpace, ContactModel::kElasticLayer}) {
     const WheelSpec w = FlatWheel(model, 6, 0.45, 4);
     ContactSolver warm(w, g), cold(w, g);

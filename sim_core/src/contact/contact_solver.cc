@@ -216,8 +216,10 @@ __attribute__((target_clones("avx2", "default"))) void WinklerPressures(const do
 }
 
 // --- The load-controlled CG's passes over the cells, four doubles at a time ---------------------
-// Each is a pass of SolveCgLoad; "the contact set" is the cells with p > 0. The default clone
-// computes the same bits as the AVX2 one (the same four-lane operations, in the same order).
+// Each is a pass of SolveCgLoad; "the contact set" is the cells with p > 0. n is a multiple of
+// four: the solver's arrays are padded to it with cells that can carry nothing (p, u, r, t 0, base
+// -inf, ok 0), which every pass leaves so. The default clone computes the same bits as the AVX2
+// one (the same four-lane operations, in the same order).
 
 inline void Store4(double* p, const V4d& v) { std::memcpy(p, &v, sizeof v); }
 inline double HorizontalSum(const V4d& v) { return (v[0] + v[1]) + (v[2] + v[3]); }
@@ -229,8 +231,7 @@ __attribute__((target_clones("avx2", "default"))) double PkGap(const double* u, 
                                                                int* count) {
   V4d s = V4d{};
   V4l m = V4l{};
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d uv, bv, pv;
     Load4(u + c, uv);
     Load4(base + c, bv);
@@ -241,35 +242,22 @@ __attribute__((target_clones("avx2", "default"))) double PkGap(const double* u, 
     s += in ? gv : V4d{};
     m += in;
   }
-  double ss = HorizontalSum(s);
-  int mm = HorizontalCount(m);
-  for (; c < n; ++c) {
-    g[c] = u[c] - base[c];
-    if (p[c] > 0) {
-      ss += g[c];
-      ++mm;
-    }
-  }
-  *count = mm;
-  return ss;
+  *count = HorizontalCount(m);
+  return HorizontalSum(s);
 }
 
 // The sum of (g - gbar)^2 over the contact set.
 __attribute__((target_clones("avx2", "default"))) double PkNorm(const double* g, const double* p,
                                                                 int n, double gbar) {
   V4d s = V4d{};
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d gv, pv;
     Load4(g + c, gv);
     Load4(p + c, pv);
     const V4d d = gv - gbar;
     s += pv > 0 ? d * d : V4d{};
   }
-  double ss = HorizontalSum(s);
-  for (; c < n; ++c)
-    if (p[c] > 0) ss += (g[c] - gbar) * (g[c] - gbar);
-  return ss;
+  return HorizontalSum(s);
 }
 
 // g -= gbar everywhere; the direction t = g + beta t on the contact set (0 off it); returns the
@@ -278,8 +266,7 @@ __attribute__((target_clones("avx2", "default"))) double PkDirection(double* g, 
                                                                      const double* p, int n,
                                                                      double gbar, double beta) {
   V4d s = V4d{};
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d gv, tv, pv;
     Load4(g + c, gv);
     Load4(t + c, tv);
@@ -291,30 +278,20 @@ __attribute__((target_clones("avx2", "default"))) double PkDirection(double* g, 
     Store4(t + c, tv);
     s += in ? gv * tv : V4d{};
   }
-  double ss = HorizontalSum(s);
-  for (; c < n; ++c) {
-    g[c] -= gbar;
-    t[c] = p[c] > 0 ? g[c] + beta * t[c] : 0.0;
-    if (p[c] > 0) ss += g[c] * t[c];
-  }
-  return ss;
+  return HorizontalSum(s);
 }
 
 // The sum of r over the contact set.
 __attribute__((target_clones("avx2", "default"))) double PkSetSum(const double* r, const double* p,
                                                                   int n) {
   V4d s = V4d{};
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d rv, pv;
     Load4(r + c, rv);
     Load4(p + c, pv);
     s += pv > 0 ? rv : V4d{};
   }
-  double ss = HorizontalSum(s);
-  for (; c < n; ++c)
-    if (p[c] > 0) ss += r[c];
-  return ss;
+  return HorizontalSum(s);
 }
 
 // The sum of (r - rbar) t over the contact set.
@@ -323,18 +300,14 @@ __attribute__((target_clones("avx2", "default"))) double PkCurvature(const doubl
                                                                      const double* p, int n,
                                                                      double rbar) {
   V4d s = V4d{};
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d rv, tv, pv;
     Load4(r + c, rv);
     Load4(t + c, tv);
     Load4(p + c, pv);
     s += pv > 0 ? (rv - rbar) * tv : V4d{};
   }
-  double ss = HorizontalSum(s);
-  for (; c < n; ++c)
-    if (p[c] > 0) ss += (r[c] - rbar) * t[c];
-  return ss;
+  return HorizontalSum(s);
 }
 
 // The step p - tau t on the contact set, clipped at 0, and -tau g on the cells that may carry
@@ -355,8 +328,7 @@ __attribute__((target_clones("avx2", "default"))) double PkStep(
     }
     ++noff;
   };
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d pv, tv, gv;
     V4u8 ok8;
     Load4(p + c, pv);
@@ -385,36 +357,16 @@ __attribute__((target_clones("avx2", "default"))) double PkStep(
       }
     }
   }
-  double ss = HorizontalSum(s);
-  for (; c < n; ++c) {
-    const double old = p[c];
-    pold[c] = old;
-    double pc = old;
-    if (old > 0) {
-      pc = old - tau * t[c];
-      if (pc < 0) {
-        note(c, -pc);
-        pc = 0;
-      }
-    } else if (ok[c] && g[c] < 0) {
-      pc = -tau * g[c];
-      note(c, pc);
-      any_added = true;
-    }
-    p[c] = pc;
-    ss += pc;
-  }
   *off = noff;
   *added = any_added;
-  return ss;
+  return HorizontalSum(s);
 }
 
 // p *= scale; returns the sum of |p - pold|.
 __attribute__((target_clones("avx2", "default"))) double PkScale(double* p, const double* pold,
                                                                  int n, double scale) {
   V4d s = V4d{};
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d pv, ov;
     Load4(p + c, pv);
     Load4(pold + c, ov);
@@ -423,26 +375,19 @@ __attribute__((target_clones("avx2", "default"))) double PkScale(double* p, cons
     const V4d d = pv - ov;
     s += d < 0 ? -d : d;
   }
-  double ss = HorizontalSum(s);
-  for (; c < n; ++c) {
-    p[c] *= scale;
-    ss += std::fabs(p[c] - pold[c]);
-  }
-  return ss;
+  return HorizontalSum(s);
 }
 
 // u = scale (u - tau r).
 __attribute__((target_clones("avx2", "default"))) void PkDisplacement(double* u, const double* r,
                                                                       int n, double tau,
                                                                       double scale) {
-  int c = 0;
-  for (; c + 4 <= n; c += 4) {
+  for (int c = 0; c < n; c += 4) {
     V4d uv, rv;
     Load4(u + c, uv);
     Load4(r + c, rv);
     Store4(u + c, scale * (uv - tau * rv));
   }
-  for (; c < n; ++c) u[c] = scale * (u[c] - tau * r[c]);
 }
 
 }  // namespace
@@ -468,6 +413,7 @@ struct ContactSolver::Impl {
   ContactGrid grid;
   ContactSolverOptions opt;
   int nx = 0, ny = 0, n = 0;    // grid
+  int nv = 0;                   // n padded to a multiple of four (the arrays' size)
   int px = 0, py = 0, ncx = 0;  // padded grid, complex row length px / 2 + 1
   double area = 0;
   double estar = 0;
@@ -566,22 +512,24 @@ ContactSolver::Impl::Impl(const WheelSpec& w, const ContactGrid& gr, const Conta
   if (wheel.model != ContactModel::kHalfSpace)
     k_winkler =
         wheel.youngs_modulus_mpa * (1 - nu) / ((1 + nu) * (1 - 2 * nu) * wheel.rubber_thickness_mm);
+  // Padded to a multiple of four with cells that carry nothing (the load-controlled CG's passes).
+  nv = (n + 3) / 4 * 4;
   gap.resize(n);
-  base.resize(n);
-  ok.resize(n);
-  p.assign(n, 0.0);
-  prev_p.assign(n, 0.0);
+  base.assign(nv, -kInf);
+  ok.assign(nv, 0);
+  p.assign(nv, 0.0);
+  prev_p.assign(nv, 0.0);
   for (int j = 0; j < ny; ++j)
     for (int i = 0; i < nx; ++i)
       gap[i + nx * j] =
           WheelGap(wheel, grid.x0_mm + (i + 0.5) * grid.dx_mm, grid.y0_mm + (j + 0.5) * grid.dy_mm);
   if (wheel.model == ContactModel::kWinkler) return;
-  u.assign(n, 0.0);
-  g.assign(n, 0.0);
-  t.assign(n, 0.0);
-  r.assign(n, 0.0);
-  pold.assign(n, 0.0);
-  prev_u.assign(n, 0.0);
+  u.assign(nv, 0.0);
+  g.assign(nv, 0.0);
+  t.assign(nv, 0.0);
+  r.assign(nv, 0.0);
+  pold.assign(nv, 0.0);
+  prev_u.assign(nv, 0.0);
   px = 2 * nx;
   py = 2 * ny;
   ncx = px / 2 + 1;
@@ -759,7 +707,7 @@ void ContactSolver::Impl::UpdateU(double tau, int off, double scale) {
   if (off > kSparseCells) {
     Convolve(p.data(), u.data());
   } else {
-    PkDisplacement(u.data(), r.data(), n, tau, scale);
+    PkDisplacement(u.data(), r.data(), nv, tau, scale);
     for (int k = 0; k < off; ++k) AddInfluence(sparse_cell[k], scale * sparse_amount[k], u.data());
   }
   u_of_p = true;
@@ -927,29 +875,29 @@ double ContactSolver::Impl::SolveCgLoad(double force, double delta_guess, int* i
   for (int it = 0; it < opt.max_iterations; ++it) {
     ++*iterations;
     int ns = 0;
-    const double gs = PkGap(u.data(), base.data(), p.data(), n, g.data(), &ns);  // gap + delta
+    const double gs = PkGap(u.data(), base.data(), p.data(), nv, g.data(), &ns);  // gap + delta
     if (ns == 0) break;
     gbar = gs / ns;
-    const double gg = PkNorm(g.data(), p.data(), n, gbar);
+    const double gg = PkNorm(g.data(), p.data(), nv, gbar);
     if (gg == 0) break;
     const double beta = restart ? 0.0 : gg / g_old;
     g_old = gg;
-    const double num = PkDirection(g.data(), t.data(), p.data(), n, gbar, beta);
+    const double num = PkDirection(g.data(), t.data(), p.data(), nv, gbar, beta);
     Convolve(t.data(), r.data());
-    const double rbar = PkSetSum(r.data(), p.data(), n) / ns;
-    const double den = PkCurvature(r.data(), t.data(), p.data(), n, rbar);
+    const double rbar = PkSetSum(r.data(), p.data(), nv) / ns;
+    const double den = PkCurvature(r.data(), t.data(), p.data(), nv, rbar);
     if (!(den > 0)) break;
     const double tau = num / den;
     bool added = false;
     int off = 0;  // cells set off the linear step (as in SolveCg)
-    const double nsum = PkStep(p.data(), pold.data(), t.data(), g.data(), ok.data(), n, tau,
+    const double nsum = PkStep(p.data(), pold.data(), t.data(), g.data(), ok.data(), nv, tau,
                                kSparseCells, sparse_cell, sparse_amount, &off, &added);
     if (!(nsum > 0)) {
       u_of_p = false;
       break;
     }
     const double scale = target_sum / nsum;
-    const double dsum = PkScale(p.data(), pold.data(), n, scale);
+    const double dsum = PkScale(p.data(), pold.data(), nv, scale);
     UpdateU(tau, off, scale);
     restart = added;
     if (dsum / target_sum < opt.tolerance && !added) break;
