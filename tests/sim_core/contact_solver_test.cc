@@ -11,6 +11,8 @@
 #include <limits>
 #include <new>
 #include <numbers>
+#include <string>
+#include <utility>
 #include <vector>
 
 // Counting replacements of the global allocation functions (for the no-allocation test). g++
@@ -127,55 +129,43 @@ TEST(ContactSolver, WheelGapFollowsTheCylinderAndTheEdgeRound) {
   EXPECT_TRUE(std::isinf(WheelGap(w, std::nan(""), 0)));
 }
 
+// On a 64 x 64 grid and on an odd one (63 x 61: a cell count that is no multiple of the
+// solver's four-lane passes).
 TEST(ContactSolver, HalfSpaceSphereMatchesHertzUnderForceAndPositionControl) {
   const WheelSpec w = FlatWheel(ContactModel::kHalfSpace);
   const double rs = 75, force = 20;
   const HertzPoint hz = Hertz(force, rs, Estar(w));  // a = 5.31 mm, p0 = 0.339 MPa
-  const ContactGrid g = CenteredGrid(64, 64, 0.25, 0.25);
-  ContactSolver solver(w, g);
-  const auto h = SphereCap(g, rs);
-  const std::vector<uint8_t> mask(h.size(), 1);
-  std::vector<float> p(h.size());
+  for (const auto& [nx, ny] : {std::pair{64, 64}, std::pair{63, 61}}) {
+    SCOPED_TRACE(std::to_string(nx) + " x " + std::to_string(ny));
+    const ContactGrid g = CenteredGrid(nx, ny, 0.25, 0.25);
+    const int ic = nx / 2, jc = ny / 2;  // the cell on the sphere's axis
+    ContactSolver solver(w, g);
+    const auto h = SphereCap(g, rs);
+    const std::vector<uint8_t> mask(h.size(), 1);
+    std::vector<float> p(h.size());
 
-  const ContactResult fr = solver.SolveForce(h, mask, force, p);
-  ASSERT_TRUE(fr.converged);
-  EXPECT_NEAR(fr.force_n, force, 1e-6 * force);
-  EXPECT_NEAR(fr.max_pressure_mpa / hz.p0, 1, 0.01);
-  EXPECT_NEAR(ContactRadius(p, g, 32, 32) / hz.a, 1, 0.02);
-  EXPECT_NEAR(std::sqrt(fr.contact_cells * g.cell_area_mm2() / kPi) / hz.a, 1, 0.02);
-  EXPECT_NEAR(fr.approach_mm / hz.delta, 1, 0.01);
-  double sum = 0;
-  for (float v : p) sum += v;
-  EXPECT_NEAR(sum * g.cell_area_mm2(), fr.force_n, 1e-5 * force);
+    const ContactResult fr = solver.SolveForce(h, mask, force, p);
+    ASSERT_TRUE(fr.converged);
+    EXPECT_NEAR(fr.force_n, force, 1e-6 * force);
+    EXPECT_NEAR(fr.max_pressure_mpa / hz.p0, 1, 0.01);
+    EXPECT_NEAR(ContactRadius(p, g, ic, jc) / hz.a, 1, 0.02);
+    EXPECT_NEAR(std::sqrt(fr.contact_cells * g.cell_area_mm2() / kPi) / hz.a, 1, 0.02);
+    EXPECT_NEAR(fr.approach_mm / hz.delta, 1, 0.01);
+    double sum = 0;
+    for (float v : p) sum += v;
+    EXPECT_NEAR(sum * g.cell_area_mm2(), fr.force_n, 1e-5 * force);
 
-  const ContactResult pr = solver.SolvePosition(h, mask, hz.delta, p);
-  ASSERT_TRUE(pr.converged);
-  EXPECT_NEAR(pr.force_n / force, 1, 0.01);
-  EXPECT_DOUBLE_EQ(pr.approach_mm, hz.delta);
-  std::printf(
-      "[hertz sphere] p0 err %+.3f%%  a err %+.3f%% (interp)  delta err %+.3f%%  "
-      "F(delta_H) err %+.3f%%  iterations %d\n",
-      100 * (fr.max_pressure_mpa / hz.p0 - 1), 100 * (ContactRadius(p, g, 32, 32) / hz.a - 1),
-      100 * (fr.approach_mm / hz.delta - 1), 100 * (pr.force_n / force - 1), fr.iterations);
-}
-
-// The same on a grid whose cell count is odd (no multiple of the solver's four-lane passes):
-// force control against Hertz, p0 within 1 %, a within 2 %.
-TEST(ContactSolver, HalfSpaceSphereMatchesHertzOnAnOddGrid) {
-  const WheelSpec w = FlatWheel(ContactModel::kHalfSpace);
-  const double rs = 75, force = 20;
-  const HertzPoint hz = Hertz(force, rs, Estar(w));
-  const ContactGrid g = CenteredGrid(63, 61, 0.25, 0.25);  // the centre cell is (31, 30)
-  ContactSolver solver(w, g);
-  const auto h = SphereCap(g, rs);
-  const std::vector<uint8_t> mask(h.size(), 1);
-  std::vector<float> p(h.size());
-  const ContactResult fr = solver.SolveForce(h, mask, force, p);
-  ASSERT_TRUE(fr.converged);
-  EXPECT_NEAR(fr.force_n, force, 1e-6 * force);
-  EXPECT_NEAR(fr.max_pressure_mpa / hz.p0, 1, 0.01);
-  EXPECT_NEAR(ContactRadius(p, g, 31, 30) / hz.a, 1, 0.02);
-  EXPECT_NEAR(fr.approach_mm / hz.delta, 1, 0.01);
+    const ContactResult pr = solver.SolvePosition(h, mask, hz.delta, p);
+    ASSERT_TRUE(pr.converged);
+    EXPECT_NEAR(pr.force_n / force, 1, 0.01);
+    EXPECT_DOUBLE_EQ(pr.approach_mm, hz.delta);
+    std::printf(
+        "[hertz sphere %d x %d] p0 err %+.3f%%  a err %+.3f%% (interp)  delta err %+.3f%%  "
+        "F(delta_H) err %+.3f%%  iterations %d\n",
+        nx, ny, 100 * (fr.max_pressure_mpa / hz.p0 - 1),
+        100 * (ContactRadius(p, g, ic, jc) / hz.a - 1), 100 * (fr.approach_mm / hz.delta - 1),
+        100 * (pr.force_n / force - 1), fr.iterations);
+  }
 }
 
 // Mid-width profile of a long cylinder contact: p0 and a against 2-D Hertz with the load per
