@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import time
+import unittest
 import urllib.request
 
 import grpc
@@ -90,6 +91,22 @@ def short_pass_job(tmp_root):
     with open(path, "w") as f:
         f.write(json_format.MessageToJson(job))
     return job, path
+
+
+class ShortJobTestCase(unittest.TestCase):
+    """The live-mode tests' fixture: a temporary folder (named after `tmp_prefix`) with the gRPC
+    stubs generated into it, and short_pass_job() as cls.job and cls.job_file."""
+    tmp_prefix = "surfgrind_live_"
+
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = new_tempdir(cls.tmp_prefix)
+        load_stubs(cls.tmp.name)
+        cls.job, cls.job_file = short_pass_job(cls.tmp.name)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
 
 
 def submit_request(job, cell_name=None, idempotency_key=""):

@@ -277,16 +277,8 @@ def max_deviation(live_d, job_d):
     return max(abs(x - y) for x, y in finite_pairs(live_d, job_d))
 
 
-class LiveFaultsTest(unittest.TestCase):
-    @classmethod
-    def setUpClass(cls):
-        cls.tmp = h.new_tempdir("surfgrind_live_faults_")
-        h.load_stubs(cls.tmp.name)
-        cls.job, cls.job_file = h.short_pass_job(cls.tmp.name)
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.tmp.cleanup()
+class LiveFaultsTest(h.ShortJobTestCase):
+    tmp_prefix = "surfgrind_live_faults_"
 
     def setUp(self):
         self.t0 = time.monotonic()

@@ -27,16 +27,8 @@ import daemon_harness as h
 RIG = None
 
 
-class RigCell(unittest.TestCase):
-    @classmethod
-    def setUpClass(cls):
-        cls.tmp = h.new_tempdir("surfgrind_rig_cell_")
-        h.load_stubs(cls.tmp.name)
-        cls.job, cls.job_file = h.short_pass_job(cls.tmp.name)
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.tmp.cleanup()
+class RigCell(h.ShortJobTestCase):
+    tmp_prefix = "surfgrind_rig_cell_"
 
     def start_daemon(self, name, extra):
         root = os.path.join(self.tmp.name, name)

@@ -24,16 +24,8 @@ import daemon_harness as h
 RIG = None
 
 
-class RigLiveTest(unittest.TestCase):
-    @classmethod
-    def setUpClass(cls):
-        cls.tmp = h.new_tempdir("surfgrind_rig_live_")
-        h.load_stubs(cls.tmp.name)
-        cls.job, cls.job_file = h.short_pass_job(cls.tmp.name)
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.tmp.cleanup()
+class RigLiveTest(h.ShortJobTestCase):
+    tmp_prefix = "surfgrind_rig_live_"
 
     def run_pass(self, name, force_scale):
         """A fresh daemon and rig; returns (the job's result, the final live state, the streamed

@@ -5,13 +5,11 @@
 // daemon's health, /metrics and GetLinkStatus fed by a cell link whose state the test sets.
 #include "daemon/cell_link.h"
 
-#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 #include <spdlog/spdlog.h>
 #include <unistd.h>
 
-#include <condition_variable>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -20,6 +18,7 @@
 
 #include "../../drivers/modbus/modbus_test_support.h"
 #include "daemon/server.h"
+#include "health_check.h"
 #include "surfgrind/config/config.h"
 #include "surfgrind/drivers/can/loopback_bus.h"
 #include "surfgrind/drivers/loopback_link.h"
@@ -320,36 +319,6 @@ TEST_F(CellLinkTest, OpenErrorsNameTheKey) {
 }
 
 // ---- The daemon's health, /metrics and GetLinkStatus for the cell link ------------------------
-
-// grpc.health.v1.Health/Check for `service`; the status enum (1 SERVING, 2 NOT_SERVING).
-int HealthStatus(const std::shared_ptr<grpc::Channel>& channel, const std::string& service) {
-  // HealthCheckRequest{service}: field 1, length-delimited.
-  std::string request_bytes = std::string("\x0A", 1) + static_cast<char>(service.size()) + service;
-  grpc::Slice slice(request_bytes);
-  grpc::ByteBuffer request(&slice, 1), response;
-  grpc::GenericStub generic(channel);
-  grpc::ClientContext ctx;
-  grpc::Status status;
-  std::mutex mu;
-  std::condition_variable cv;
-  bool done = false;
-  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response,
-                    [&](grpc::Status s) {
-                      std::lock_guard lock(mu);
-                      status = s;
-                      done = true;
-                      cv.notify_one();
-                    });
-  std::unique_lock lock(mu);
-  cv.wait(lock, [&] { return done; });
-  if (!status.ok()) return -static_cast<int>(status.error_code());
-  std::vector<grpc::Slice> slices;
-  if (!response.Dump(&slices).ok()) return -1;
-  std::string bytes;
-  for (auto& s : slices) bytes.append(reinterpret_cast<const char*>(s.begin()), s.size());
-  // HealthCheckResponse{status}: 08 <status>.
-  return bytes.size() == 2 && bytes[0] == 0x08 ? bytes[1] : -1;
-}
 
 TEST_F(CellLinkTest, DaemonShowsTheCellLinkInHealthMetricsAndLinkStatus) {
   const fs::path dir = TempDir("daemon");

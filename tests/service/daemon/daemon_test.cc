@@ -1,6 +1,5 @@
 // The daemon in process: the real gRPC server on 127.0.0.1 port 0, real stubs over loopback,
 // a real SQLite store in a temporary folder, and the loopback controller link.
-#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 #include <spdlog/spdlog.h>
@@ -14,6 +13,7 @@
 
 #include "../../drivers/modbus/modbus_test_support.h"
 #include "daemon/server.h"
+#include "health_check.h"
 #include "surfgrind/drivers/loopback_link.h"
 #include "surfgrind/drivers/loopback_sources.h"
 #include "surfgrind/service/job.h"
@@ -695,32 +695,8 @@ TEST_F(DaemonTest, GracefulShutdownWithOpenStreams) {
 
 TEST_F(DaemonTest, HealthCheckIsServing) {
   StartDaemon();
-  // The standard health service answers for the server and each service.
-  grpc::ClientContext ctx;
-  grpc::Slice empty("");
-  grpc::ByteBuffer request(&empty, 1), response;
-  // grpc.health.v1.HealthCheckRequest{service = ""}: an empty message.
-  grpc::GenericStub generic(channel_);
-  grpc::Status status;
-  std::mutex mu;
-  std::condition_variable cv;
-  bool done = false;
-  generic.UnaryCall(&ctx, "/grpc.health.v1.Health/Check", grpc::StubOptions(), &request, &response,
-                    [&](grpc::Status s) {
-                      std::lock_guard lock(mu);
-                      status = s;
-                      done = true;
-                      cv.notify_one();
-                    });
-  std::unique_lock lock(mu);
-  cv.wait(lock, [&] { return done; });
-  ASSERT_TRUE(status.ok()) << status.error_message();
-  std::vector<grpc::Slice> slices;
-  ASSERT_TRUE(response.Dump(&slices).ok());
-  std::string bytes;
-  for (auto& s : slices) bytes.append(reinterpret_cast<const char*>(s.begin()), s.size());
-  // HealthCheckResponse{status = SERVING (1)}: field 1, varint: 08 01.
-  EXPECT_EQ(bytes, std::string("\x08\x01", 2));
+  // The standard health service answers for the server (service ""): SERVING (1).
+  EXPECT_EQ(HealthStatus(channel_, ""), 1);
 }
 
 TEST_F(DaemonTest, LiveModeFollowsAReleasedProgramWithMeasuredForces) {
