@@ -81,6 +81,7 @@ void BM_ContactStep(benchmark::State& state) {
   }
   state.SetItemsProcessed(static_cast<int64_t>(k));
   state.counters["surfels"] = static_cast<double>(plate.model->size());
+  state.counters["rebuilds"] = sim.index().rebuilds();
 }
 BENCHMARK(BM_ContactStep)
     ->ArgNames({"model", "kilosurfels"})

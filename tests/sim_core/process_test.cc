@@ -548,7 +548,7 @@ TEST(Process, RunProgramReportsOnlineProgressAndStopsWhenAsked) {
   }
 }
 
-TEST(Process, FindsMaterialDeepInsideTheWheelAndReportsTheCollision) {
+TEST(Process, MaterialPressedPastTheGridsEndIsOffTheGridNotACollision) {
   // Position control with the contact plane 3 mm below the stock surface: material stands up
   // to 3 mm into the wheel, deeper than the default search depth below the plane.
   const auto m = Build(testing::Plate(), 0.5, 0.2);
@@ -576,8 +576,99 @@ TEST(Process, FindsMaterialDeepInsideTheWheelAndReportsTheCollision) {
     }
   }
   EXPECT_NEAR(r.force_n, expected, 1e-3 * expected);
-  // The cylinder holds material beyond the grid's length (|x| > 7.1 mm up to 17 mm): a collision.
-  EXPECT_GT(r.collision_surfels, 0);
+  // The cylinder holds material beyond the grid's length (|x| > 7.1 mm up to 17 mm), 3 mm deep
+  // at most: in the 20 mm rubber, so no collision, but a contact longer than the grid. Exactly
+  // the surfels there, by a brute-force count over the whole part.
+  int off_grid = 0;
+  for (size_t i = 0; i < m->size(); ++i) {
+    const Eigen::Vector3d q = state.DisplacedPoint(*m, i).cast<double>() - cp.p_WC;
+    const double depth = q.z() - WheelGap(wheel, q.x(), q.y());
+    off_grid += std::abs(q.x()) > -g.x0_mm + 1e-3 && depth > 2e-3;
+  }
+  EXPECT_GT(off_grid, 1000);
+  EXPECT_NEAR(r.off_grid_surfels, off_grid, 0.002 * off_grid);
+  EXPECT_EQ(r.collision_surfels, 0);
+}
+
+// Brute force, over every surfel: how many are inside the wheel at this pose and approach,
+// deeper than its rubber (the hub).
+int SurfelsInTheHub(const WorkpieceModel& m, const SurfelState& state, const WheelSpec& wheel,
+                    const ContactPoint& cp, double approach_mm) {
+  const Eigen::Matrix3d R_CW = cp.q_WC.toRotationMatrix().transpose();
+  int n = 0;
+  for (size_t i = 0; i < m.size(); ++i) {
+    const Eigen::Vector3d q = R_CW * (state.DisplacedPoint(m, i).cast<double>() - cp.p_WC);
+    n += q.z() + approach_mm - WheelGap(wheel, q.x(), q.y()) > wheel.rubber_thickness_mm;
+  }
+  return n;
+}
+
+TEST(Process, FindsTheWheelInsideThePartWhereverItIs) {
+  // Poses a programmer gets wrong: the contact 30.1 mm below the stock (the plate runs through
+  // the hub), under position and force control, and the wheel turned 90 degrees about the belt
+  // direction (its disc slicing the plate). None of that material is under the wheel's face,
+  // so the step finds nothing to press on, yet the wheel is in the part: collisions, as many as
+  // a brute-force count of the surfels in the hub.
+  const auto m = Build(testing::Plate(), 0.5, 0.2);
+  SurfelState state = MakeSurfelState(*m);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  ProcessSimulation sim(*m, state, wheel, ProcessSpec{});
+  ContactPoint below;
+  below.p_WC = Eigen::Vector3d(50, 25, 0.2 - 30.1);
+  below.dwell_s = 0;
+  for (const bool force_control : {false, true}) {
+    below.force_control = force_control;
+    below.force_n = 20;
+    const ContactPointResult r = sim.Step(below, 0);
+    const int hub = SurfelsInTheHub(*m, state, wheel, below, 0.0);
+    EXPECT_GT(hub, 5000);  // |x - 50| <= 30 mm across the 25 mm width, at 0.5 mm spacing
+    EXPECT_TRUE(r.no_contact);
+    EXPECT_NEAR(r.collision_surfels, hub, 0.002 * hub) << "force control " << force_control;
+  }
+  // Turned: the plate stands in the wheel's disc, its normal across the wheel's axis. The hub
+  // material at most 0.5 mm deeper than the rubber lies in the step's search box, where only
+  // material facing the wheel is judged, so a few of the brute-force count may be missed.
+  ContactPoint turned;
+  turned.p_WC = Eigen::Vector3d(50, 25.1, 0.2);
+  turned.q_WC = Eigen::Quaterniond(Eigen::AngleAxisd(M_PI / 2, Eigen::Vector3d::UnitX()));
+  turned.force_control = false;
+  turned.dwell_s = 0;
+  const ContactPointResult r = sim.Step(turned, 1);
+  const int hub = SurfelsInTheHub(*m, state, wheel, turned, 0.0);
+  EXPECT_GT(hub, 500);
+  EXPECT_GE(r.collision_surfels, 0.95 * hub);
+  EXPECT_EQ(state.d_mm, MakeSurfelState(*m).d_mm);  // measured only (no dwell): nothing removed
+}
+
+TEST(Process, ATiltedWheelPressesPastTheGridButCollidesWithNothing) {
+  // The wheel tilted 10 degrees about the belt direction on a flat plate, pressed with 20 N: its
+  // edge digs in, and the contact is longer than the default grid (2 x 7.1 mm). That is no
+  // collision (the material is in the rubber), but the grid does not cover the contact: off the
+  // grid. A grid 2 x 12 mm long covers it, and then nothing is off the grid.
+  const auto m = Build(testing::Plate(), 0.5, 0.2);
+  ContactPoint cp;
+  cp.p_WC = Eigen::Vector3d(50, 25, 0.2);
+  cp.q_WC = Eigen::Quaterniond(Eigen::AngleAxisd(10 * M_PI / 180, Eigen::Vector3d::UnitX()));
+  cp.force_control = true;
+  cp.force_n = 20;
+  cp.dwell_s = 0;
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  for (const double half_length_mm : {0.0, 12.0}) {
+    SurfelState state = MakeSurfelState(*m);
+    ProcessSpec process;
+    process.half_length_mm = half_length_mm;
+    ProcessSimulation sim(*m, state, wheel, process);
+    const ContactPointResult r = sim.Step(cp, 0);
+    EXPECT_NEAR(r.force_n, 20, 1e-4);
+    EXPECT_EQ(r.collision_surfels, 0) << half_length_mm;
+    if (half_length_mm == 0) {
+      EXPECT_GT(r.off_grid_surfels, 0);
+    } else {
+      EXPECT_EQ(r.off_grid_surfels, 0);
+    }
+  }
 }
 
 }  // namespace

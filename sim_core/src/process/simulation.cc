@@ -1022,8 +1022,12 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     n = Localise(cells_in_order, begin, end, lp, buffers, n);
   });
   out.surfels = static_cast<int>(n);
+  const SearchBox search{hx, hy, hz, hz_up};
   if (n == 0) {
     out.no_contact = true;
+    // Nothing to press against here, but the wheel may still be in the part elsewhere (a pose
+    // below the surface, or the wheel turned into it): at the programmed pose, or infeed.
+    CheckWheelBody(R_CW, p_WC, search, cp.force_control ? 0.0 : cp.infeed_mm, out);
     return out;
   }
   GridPoints(std::span(local_x_.data(), n), std::span(local_y_.data(), n),
@@ -1130,9 +1134,15 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     };
     if (ud < -0.5 || vd < -0.5 || ud > nx - 0.5 || vd > ny - 0.5) {
       // Off the contact grid: beside the face there is no wheel, but material inside the
-      // wheel's cylinder beyond the grid's length hits the wheel where no contact is modelled.
-      if (std::abs(qy) < 0.5 * wheel_.width_mm && depth_in_cylinder() > 1e-3) {
-        ++out.collision_surfels;
+      // wheel's cylinder beyond the grid's length is in contact where none is modelled (in the
+      // rubber: the grid is too short), or hits the hub.
+      if (std::abs(qy) < 0.5 * wheel_.width_mm) {
+        const double depth = depth_in_cylinder();
+        if (depth > wheel_.rubber_thickness_mm) {
+          ++out.collision_surfels;
+        } else if (depth > 1e-3) {
+          ++out.off_grid_surfels;
+        }
       }
       // Not lowered, as ever, even where the float test put it a hair inside the grid (then it
       // is in the lowered list, ascending: marked there by a depth of 0).
@@ -1176,6 +1186,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     dirty_flag[i] = 1;
   }
   dirty_count_ = dirty_count;
+  CheckWheelBody(R_CW, p_WC, search, cr.approach_mm, out);
   out.removed_mm3 = removed;
   removed_mm3_ += removed;
   time_s_ += cp.dwell_s;
@@ -1194,6 +1205,60 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     trace_.mask = mask_;
   }
   return out;
+}
+
+void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen::Vector3f& p_WC,
+                                       const SearchBox& box, double approach_mm,
+                                       ContactPointResult& out) const {
+  if (!std::isfinite(approach_mm)) return;
+  const float r = static_cast<float>(wheel_.radius_mm);
+  const float half_w = static_cast<float>(0.5 * wheel_.width_mm);
+  // The undeformed wheel at this approach: the cylinder about the axis (0, y, R - approach),
+  // radius R, |y| <= W / 2. A box (in W) can hold material in it, outside the search box, only
+  // if its bounds in C (conservative: the rotated box's bounding box), cut to the wheel's width,
+  // reach out of the search box and into the cylinder's disc.
+  const float axis_z = static_cast<float>(wheel_.radius_mm - approach_mm);
+  const Eigen::Matrix3f abs_R = R_CW.cwiseAbs();
+  auto may_hold = [&](const SurfelIndex::Box& b) {
+    const Eigen::Vector3f m = R_CW * (0.5f * (b.lo + b.hi) - p_WC);
+    const Eigen::Vector3f e = abs_R * (0.5f * (b.hi - b.lo));
+    const Eigen::Vector3f lo = m - e, hi = m + e;
+    if (hi.y() < -half_w || lo.y() > half_w) return false;
+    // The rectangle [x0, x1] x [z0, z1] (in the plane y = const) meets the wheel's disc.
+    auto meets_disc = [&](float x0, float x1, float z0, float z1) {
+      if (x0 > x1 || z0 > z1) return false;
+      const float cx = std::clamp(0.0f, x0, x1);
+      const float cz = std::clamp(axis_z, z0, z1);
+      return cx * cx + (cz - axis_z) * (cz - axis_z) < r * r;
+    };
+    // The box less the search box (whose y range holds the wheel's width: hy >= W / 2): the
+    // slabs beyond its x and z faces.
+    return meets_disc(std::max(lo.x(), box.hx), hi.x(), lo.z(), hi.z()) ||
+           meets_disc(lo.x(), std::min(hi.x(), -box.hx), lo.z(), hi.z()) ||
+           meets_disc(lo.x(), hi.x(), std::max(lo.z(), box.hz_up), hi.z()) ||
+           meets_disc(lo.x(), hi.x(), lo.z(), std::min(hi.z(), -box.hz));
+  };
+  const SurfelIndex::CellOrder c = index_.cell_order();
+  const float* d_mm = state_.d_mm.data();
+  index_.ForEachCellWhere(may_hold, [&](size_t begin, size_t end) {
+    for (size_t k = begin; k < end; ++k) {
+      const float d = d_mm[c.id[k]];
+      if (!std::isfinite(d)) continue;  // no stock
+      const Eigen::Vector3f p(c.p_x[k] + d * c.n_x[k], c.p_y[k] + d * c.n_y[k],
+                              c.p_z[k] + d * c.n_z[k]);
+      const Eigen::Vector3f q = R_CW * (p - p_WC);
+      if (std::abs(q.x()) <= box.hx && std::abs(q.y()) <= box.hy && q.z() >= -box.hz &&
+          q.z() <= box.hz_up) {
+        continue;  // the step's own (localised, or facing away from the wheel)
+      }
+      const double depth = q.z() + approach_mm - WheelGap(wheel_, q.x(), q.y());  // -inf outside
+      if (depth > wheel_.rubber_thickness_mm || (depth > 1e-3 && std::abs(q.x()) <= -grid_.x0_mm)) {
+        ++out.collision_surfels;  // the hub, or on the grid's length yet out of reach
+      } else if (depth > 1e-3) {
+        ++out.off_grid_surfels;
+      }
+    }
+  });
 }
 
 std::vector<ContactPointResult> RunProgram(ProcessSimulation& simulation,

@@ -107,6 +107,70 @@ void SurfelIndex::Build(const SurfelState& state) {
   moved_mm_ = 0;
   cached_box_ = {0, 0, 0, -1, -1, -1};  // the cells' ranges changed; this box is empty
   cached_ranges_.clear();
+  BuildHierarchy(state);
+}
+
+void SurfelIndex::BuildHierarchy(const SurfelState& state) {
+  hier_cells_.clear();
+  for (size_t slot = 0; slot < keys_.size(); ++slot) {
+    if (keys_[slot] == kEmpty) continue;
+    Box b{Eigen::Vector3f::Constant(INFINITY), Eigen::Vector3f::Constant(-INFINITY)};
+    Eigen::Vector3f down = Eigen::Vector3f::Zero(), up = Eigen::Vector3f::Zero();
+    for (uint32_t k = begin_[slot]; k < end_[slot]; ++k) {
+      const Eigen::Vector3f p = state.DisplacedPoint(model_, ids_[k]);
+      b.lo = b.lo.cwiseMin(p);
+      b.hi = b.hi.cwiseMax(p);
+      const Eigen::Vector3f n = model_.n_W[ids_[k]];
+      down = down.cwiseMax(n);
+      up = up.cwiseMax(-n);
+    }
+    hier_cells_.push_back({b, down, up, begin_[slot], end_[slot]});
+  }
+  // Room for rebuilds, whose cells barely change, without allocating (as the column table).
+  if (nodes_.capacity() == 0) {
+    nodes_.reserve(4 * hier_cells_.size() + 64);
+    hier_cells_.reserve(2 * hier_cells_.size() + 32);
+  }
+  nodes_.clear();
+  if (!hier_cells_.empty()) BuildNode(0, static_cast<uint32_t>(hier_cells_.size()));
+}
+
+// Median splits along the longest axis of the cells' centres: a balanced tree (depth about
+// log2 of the cell count), so a traversal's stack stays short.
+uint32_t SurfelIndex::BuildNode(uint32_t begin, uint32_t end) {
+  const uint32_t at = static_cast<uint32_t>(nodes_.size());
+  nodes_.emplace_back();
+  if (end - begin == 1) {
+    const HierCell& c = hier_cells_[begin];
+    nodes_[at] = {c.box, c.down, c.up, c.begin, c.end, true};
+    return at;
+  }
+  Eigen::Vector3f lo = Eigen::Vector3f::Constant(INFINITY), hi = -lo;
+  for (uint32_t k = begin; k < end; ++k) {
+    const Eigen::Vector3f centre = 0.5f * (hier_cells_[k].box.lo + hier_cells_[k].box.hi);
+    lo = lo.cwiseMin(centre);
+    hi = hi.cwiseMax(centre);
+  }
+  int axis = 0;
+  (hi - lo).maxCoeff(&axis);
+  const uint32_t mid = begin + (end - begin) / 2;
+  std::nth_element(hier_cells_.begin() + begin, hier_cells_.begin() + mid,
+                   hier_cells_.begin() + end, [axis](const HierCell& a, const HierCell& b) {
+                     return a.box.lo[axis] + a.box.hi[axis] < b.box.lo[axis] + b.box.hi[axis];
+                   });
+  const uint32_t left = BuildNode(begin, mid);
+  const uint32_t right = BuildNode(mid, end);
+  const Box& a = nodes_[left].box;
+  const Box& b = nodes_[right].box;
+  const Node& na = nodes_[left];
+  const Node& nb = nodes_[right];
+  nodes_[at] = {{a.lo.cwiseMin(b.lo), a.hi.cwiseMax(b.hi)},
+                na.down.cwiseMax(nb.down),
+                na.up.cwiseMax(nb.up),
+                left,
+                right,
+                false};
+  return at;
 }
 
 void SurfelIndex::Refresh(const SurfelState& state) {

@@ -47,8 +47,14 @@ struct ContactPointResult {
   int contact_cells = 0;
   int iterations = 0;
   bool converged = true;
-  bool no_contact = false;    // the wheel touched nothing
-  int collision_surfels = 0;  // workpiece inside the wheel body off its face (edges, sides)
+  bool no_contact = false;  // the wheel touched nothing
+  // Workpiece inside the wheel's body where the contact model cannot hold it: deeper than the
+  // rubber (the hub), or anywhere in the wheel beyond the searched region (a pose that puts the
+  // wheel into or through the part).
+  int collision_surfels = 0;
+  // Workpiece in the wheel's rubber beyond the contact grid's length: a contact longer than the
+  // grid (a tilted or deeply pressed wheel). Not modelled there; raise the contact half length.
+  int off_grid_surfels = 0;
 };
 
 // A numeric or process problem, counted, with the contact point where it happened.
@@ -124,6 +130,13 @@ class ProcessSimulation {
 
  private:
   void GrowLocal(size_t count);  // room for this many candidates in the local_* buffers
+  // The wheel's body at this pose (approach known) against all the workpiece outside the
+  // localisation's box (the surfels in it were judged by the step): counts into out.
+  struct SearchBox {
+    float hx, hy, hz, hz_up;  // |x| <= hx, |y| <= hy, -hz <= z <= hz_up, in C
+  };
+  void CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen::Vector3f& p_WC,
+                      const SearchBox& box, double approach_mm, ContactPointResult& out) const;
 
   const WorkpieceModel& model_;
   SurfelState& state_;

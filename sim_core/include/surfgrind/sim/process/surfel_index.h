@@ -11,6 +11,11 @@
 // The index also keeps each surfel's base point and design normal in cell order, structure-of-
 // arrays (24 bytes per surfel): the contact step streams a cell's surfels from there in vector
 // lanes instead of gathering them from the model by id (docs/PERFORMANCE.md).
+//
+// And a bounding-volume hierarchy over the occupied cells (the box of each cell's displaced
+// points as built, grown by the largest move since), for questions about a large region that
+// few cells reach into: which surfels are inside the wheel's body anywhere, not only under its
+// face.
 #pragma once
 
 #include <Eigen/Core>
@@ -68,13 +73,27 @@ class SurfelIndex {
   template <class F>
   void ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi, F&& f);
 
+  // An axis-aligned box in W, mm.
+  struct Box {
+    Eigen::Vector3f lo, hi;
+  };
+  // Calls f(begin, end) with the cell-order positions of each occupied cell whose box passes
+  // keep(box). keep is asked of the boxes around groups of cells first and must be conservative:
+  // true for a box whenever it would be true for any box inside it (an overlap test). The boxes
+  // are grown by the largest move since the build, so every surfel's displaced point lies in its
+  // cell's box.
+  template <class Keep, class F>
+  void ForEachCellWhere(Keep&& keep, F&& f) const;
+
   double cell_mm() const { return cell_mm_; }
   int rebuilds() const { return rebuilds_; }
 
  private:
   void Build(const SurfelState& state);
   void BuildColumns();
-  static uint64_t Mix(uint64_t k) {  // splitmix64 finaliser
+  void BuildHierarchy(const SurfelState& state);
+  uint32_t BuildNode(uint32_t begin, uint32_t end);  // over hier_cells_[begin, end)
+  static uint64_t Mix(uint64_t k) {                  // splitmix64 finaliser
     k ^= k >> 30;
     k *= 0xbf58476d1ce4e5b9ULL;
     k ^= k >> 27;
@@ -119,7 +138,48 @@ class SurfelIndex {
   // none since the last build) and the id ranges [begin, end) of its occupied cells, in order.
   std::array<int64_t, 6> cached_box_{0, 0, 0, -1, -1, -1};
   std::vector<std::pair<uint32_t, uint32_t>> cached_ranges_;
+  // The hierarchy: node 0 is the root (none if empty); a leaf is one occupied cell (its id range
+  // [first, last)), an inner node has children first and last.
+  // Grinding moves a point along -n only: by up to `moved` mm, its box grows by moved * down
+  // below and moved * up above, per axis (down = max(0, n), up = max(0, -n) over its surfels'
+  // normals), so a face ground flat stays as tight as it was built.
+  struct Node {
+    Box box;
+    Eigen::Vector3f down, up;
+    uint32_t first = 0, last = 0;
+    bool leaf = false;
+  };
+  std::vector<Node> nodes_;
+  // Scratch for the build: the occupied cells' boxes and id ranges, reordered by the splits.
+  struct HierCell {
+    Box box;
+    Eigen::Vector3f down, up;
+    uint32_t begin, end;
+  };
+  std::vector<HierCell> hier_cells_;
 };
+
+template <class Keep, class F>
+void SurfelIndex::ForEachCellWhere(Keep&& keep, F&& f) const {
+  if (nodes_.empty()) return;
+  const float moved = static_cast<float>(moved_mm_);
+  constexpr float kRounding = 1e-4f;  // mm, float rounding of the boxes and the points
+  uint32_t stack[64];
+  int top = 0;
+  stack[top++] = 0;
+  while (top > 0) {
+    const Node& node = nodes_[stack[--top]];
+    const Box grown{(node.box.lo - moved * node.down).array() - kRounding,
+                    (node.box.hi + moved * node.up).array() + kRounding};
+    if (!keep(grown)) continue;
+    if (node.leaf) {
+      f(size_t{node.first}, size_t{node.last});
+    } else {
+      stack[top++] = node.last;
+      stack[top++] = node.first;
+    }
+  }
+}
 
 template <class F>
 void SurfelIndex::ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
