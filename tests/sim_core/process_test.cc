@@ -73,6 +73,48 @@ TEST(SurfelIndex, FindsEverySurfelThatABruteForceScanFindsEvenAfterTheyMove) {
   EXPECT_GE(index.rebuilds(), 1);  // 1.8 mm of moves through 2 mm cells: past half a cell
 }
 
+TEST(SurfelIndex, TheCellHierarchyFindsEverySurfelInABoxAsABruteForceScanDoes) {
+  // A sphere ground down on its cap (displaced points move along -n, by different amounts), the
+  // hierarchy asked for boxes (keep: the node's box overlaps the query box): every surfel whose
+  // displaced point is in the query box must be in a visited cell, and no cell twice.
+  const auto m = Build(testing::Sphere(20), 0.5, 0.3);
+  SurfelState s = MakeSurfelState(*m);
+  SurfelIndex index(*m, s, 2.0);
+  const SurfelIndex::CellOrder order = index.cell_order();
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<float> u(-22, 22), size(0.5f, 8);
+  for (int round = 0; round < 4; ++round) {
+    for (int q = 0; q < 100; ++q) {
+      const Eigen::Vector3f c(u(rng), u(rng), u(rng));
+      const Eigen::Vector3f lo = c - Eigen::Vector3f::Constant(size(rng));
+      const Eigen::Vector3f hi = c + Eigen::Vector3f::Constant(size(rng));
+      std::vector<uint8_t> visited(m->size(), 0);
+      index.ForEachCellWhere(
+          [&](const SurfelIndex::Box& b) {
+            return (b.lo.array() <= hi.array()).all() && (b.hi.array() >= lo.array()).all();
+          },
+          [&](size_t begin, size_t end) {
+            for (size_t k = begin; k < end; ++k) ++visited[order.id[k]];
+          });
+      for (size_t i = 0; i < m->size(); ++i) {
+        ASSERT_LE(visited[i], 1);
+        const Eigen::Vector3f p = s.DisplacedPoint(*m, i);
+        if ((p.array() >= lo.array()).all() && (p.array() <= hi.array()).all()) {
+          ASSERT_TRUE(visited[i]) << "round " << round << " surfel " << i;
+        }
+      }
+    }
+    // Grind: the cap by up to 0.3 mm, more toward the pole; the index follows (and rebuilds).
+    for (int step = 0; step < 10; ++step) {
+      for (size_t i = 0; i < m->size(); ++i) {
+        if (m->p_WB[i].z() > 8) s.d_mm[i] -= 0.003f * (round + 1) * (m->p_WB[i].z() - 8);
+      }
+      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
+      index.Refresh(s);
+    }
+  }
+}
+
 TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder) {
   // A sphere: columns of the index hold several layers, so the column table matters.
   const auto m = Build(testing::Sphere(20), 0.5, 0.3);
