@@ -1,8 +1,11 @@
+#include <fcntl.h>
 #include <google/protobuf/util/json_util.h>
+#include <sys/stat.h>
+#include <unistd.h>
 
 #include <cctype>
-#include <fstream>
-#include <sstream>
+#include <cerrno>
+#include <cstring>
 
 #include "surfgrind/service/job.h"
 #include "surfgrind/sim/error.h"
@@ -51,17 +54,45 @@ v1::Job ParseJobJson(std::string_view json, const std::string& source) {
 }
 
 JobFile LoadJobFile(const std::filesystem::path& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::error_code ec;
-  if (!in || std::filesystem::is_directory(path, ec)) {
-    throw Error(ErrorCode::kNotFound, path.string(), "cannot be read (no such file?)");
+  // Only a file that does not exist is NOT_FOUND; one that exists but cannot be read (a folder,
+  // no permission) is INVALID_ARGUMENT with the system's reason.
+  const std::string name = path.string();
+  const auto fail = [&](int err) {
+    if (err == ENOENT || err == ENOTDIR) throw Error(ErrorCode::kNotFound, name, "no such file");
+    if (err == EISDIR) ThrowInvalid(name, "is a directory, not a job file");
+    ThrowInvalid(name, std::string("cannot be read: ") + std::strerror(err));
+  };
+  if (name.empty()) ThrowInvalid("job file", "empty path");
+  const int fd = ::open(name.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) fail(errno);
+  std::string text;
+  int err = 0;
+  struct stat st {};
+  if (::fstat(fd, &st) != 0) {
+    err = errno;
+  } else if (S_ISDIR(st.st_mode)) {
+    err = EISDIR;
+  } else {
+    char buf[1 << 16];
+    for (;;) {
+      const ssize_t n = ::read(fd, buf, sizeof buf);
+      if (n > 0) {
+        text.append(buf, static_cast<size_t>(n));
+      } else if (n == 0) {
+        break;
+      } else if (errno != EINTR) {
+        err = errno;
+        break;
+      }
+    }
   }
-  std::ostringstream text;
-  text << in.rdbuf();
+  ::close(fd);
+  if (err != 0) fail(err);
   JobFile f;
   f.path = path;
+  std::error_code ec;
   f.base_dir = std::filesystem::absolute(path, ec).parent_path();
-  f.job = ParseJobJson(text.str(), path.string());
+  f.job = ParseJobJson(text, name);
   return f;
 }
 

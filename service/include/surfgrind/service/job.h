@@ -28,7 +28,8 @@ struct JobFile {
   std::filesystem::path base_dir;  // relative paths in the job resolve against this folder
 };
 
-// Reads and parses a job file: NOT_FOUND if it cannot be read, INVALID_ARGUMENT as above.
+// Reads and parses a job file: NOT_FOUND if it does not exist; INVALID_ARGUMENT if it is a
+// directory or cannot be read (with the system's reason), and as above.
 JobFile LoadJobFile(const std::filesystem::path& path);
 
 // A workpiece's inputs in sim_core's types. Owns what sim_core only borrows.
