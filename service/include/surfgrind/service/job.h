@@ -20,6 +20,9 @@ namespace surfgrind::service {
 // Parses proto JSON with protobuf's own parser. Unknown fields are an error that names them.
 // Throws surfgrind::Error (INVALID_ARGUMENT, where = source) whose reason names the field path in
 // the job's JSON spelling, e.g. "(workpiece.design.patches[0].degreeU): invalid value -1".
+// The text must be strict RFC 8259 JSON (no trailing commas, single quotes, unquoted keys or
+// comments, which protobuf's parser would let through); a syntax error's `where` is
+// "source:LINE:COL". A leading UTF-8 byte order mark is skipped.
 v1::Job ParseJobJson(std::string_view json, const std::string& source);
 
 struct JobFile {
