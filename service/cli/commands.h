@@ -36,6 +36,13 @@ struct SimulateOptions {
 void AddSimulateCommand(CLI::App& app, SimulateOptions& options);
 int RunSimulate(const SimulateOptions& options);
 
+// Prepares an offline subcommand's output folder before any work is done: creates `dir` (the
+// value of the option `flag`) and `subdirs` inside it, and checks that a file can be created in
+// each. Throws surfgrind::Error (INVALID_ARGUMENT, exit 3) naming the path and the system's reason,
+// and saying so when a file is in the way of a folder.
+void PrepareOutputDir(const std::string& flag, const std::string& dir,
+                      const std::vector<std::string>& subdirs = {});
+
 // How the client subcommands reach surfgrindd; every one of them takes these flags.
 struct ConnectionOptions {
   std::string server;  // HOST:PORT; default $SURFGRIND_SERVER, else 127.0.0.1:50051

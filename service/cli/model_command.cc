@@ -1,8 +1,12 @@
 #include <spdlog/spdlog.h>
+#include <unistd.h>
 
+#include <cerrno>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
+#include <cstring>
 #include <iostream>
 
 #include "cli/commands.h"
@@ -23,6 +27,48 @@ double Ms(Clock::time_point t0) {
 }
 
 constexpr int kHistogramBins = 40;
+
+namespace fs = std::filesystem;
+
+// The nearest existing ancestor of `p` (or `p` itself) when it is not a folder: the file in the
+// way of creating `p`. Empty if there is none.
+fs::path FileInTheWay(const fs::path& p) {
+  for (fs::path q = p; !q.empty(); q = q.parent_path()) {
+    std::error_code ec;
+    const fs::file_status st = fs::status(q, ec);
+    if (fs::exists(st)) return fs::is_directory(st) ? fs::path() : q;
+    if (q == q.parent_path()) break;
+  }
+  return {};
+}
+
+void CreateDirectory(const fs::path& dir) {
+  std::error_code ec;
+  fs::create_directories(dir, ec);
+  if (!ec && fs::is_directory(dir, ec)) return;
+  std::string reason = "cannot be created: " + (ec ? ec.message() : "not a directory");
+  const fs::path blocker = FileInTheWay(dir);
+  if (blocker == dir) {
+    reason += " (a file is in the way)";
+  } else if (!blocker.empty()) {
+    reason += " (" + blocker.string() + " is a file, in the way)";
+  }
+  ThrowInvalid(dir.string(), reason);
+}
+
+// Creates and removes a file in `dir`, so that a folder we may not write to is found before the
+// work rather than after it.
+void ProbeWritable(const fs::path& dir) {
+  std::string name = (dir / ".surfgrind-write-test-XXXXXX").string();
+  const int fd = ::mkstemp(name.data());
+  if (fd < 0) {
+    const int err = errno;
+    ThrowInvalid(dir.string(), std::string("cannot be written to: ") + std::strerror(err) +
+                                   " (a file could not be created in it)");
+  }
+  ::close(fd);
+  ::unlink(name.c_str());
+}
 
 void PrintSummary(const std::string& out_dir, const service::WorkpieceInputs& in,
                   const v1::ModelReport& r) {
@@ -65,6 +111,18 @@ void PrintSummary(const std::string& out_dir, const service::WorkpieceInputs& in
 
 }  // namespace
 
+void PrepareOutputDir(const std::string& flag, const std::string& dir,
+                      const std::vector<std::string>& subdirs) {
+  if (dir.empty()) ThrowInvalid(flag, "empty path");
+  const fs::path out(dir);
+  CreateDirectory(out);
+  ProbeWritable(out);
+  for (const std::string& sub : subdirs) {
+    CreateDirectory(out / sub);
+    ProbeWritable(out / sub);
+  }
+}
+
 void AddModelCommand(CLI::App& app, ModelOptions& o) {
   CLI::App* cmd = app.add_subcommand(
       "model",
@@ -88,6 +146,8 @@ int RunModel(const ModelOptions& o) {
   const service::JobFile job = service::LoadJobFile(o.job_path);
   const sim::ToleranceBand band = service::ToleranceFromProto(job.job);
   if (!job.job.has_workpiece()) ThrowInvalid("workpiece", "is required");
+  // Before the workpiece's files are loaded and the model built, which can take a while.
+  PrepareOutputDir("--out", o.out_dir);
   const service::WorkpieceInputs in =
       service::WorkpieceFromProto(job.job.workpiece(), job.base_dir);
   timings.set_load_ms(Ms(t0));
@@ -113,9 +173,6 @@ int RunModel(const ModelOptions& o) {
 
   t0 = Clock::now();
   const std::filesystem::path out(o.out_dir);
-  std::error_code ec;
-  std::filesystem::create_directories(out, ec);
-  if (ec) ThrowInvalid(o.out_dir, "cannot be created: " + ec.message());
   sim::WriteSurfelsPly(out / "surfels.ply", *model, state, band);
   sim::WriteErrorMapPng(out / "error_map.png", *model, state, band,
                         {o.image_width_px, o.image_height_px});

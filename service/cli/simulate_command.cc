@@ -76,6 +76,12 @@ int RunSimulate(const SimulateOptions& o) {
   if (!job.job.has_workpiece()) ThrowInvalid("workpiece", "is required");
   if (!job.job.has_cell()) ThrowInvalid("cell", "is required to simulate");
   if (!job.job.has_program()) ThrowInvalid("program", "is required to simulate");
+  // The output folders are checked before the workpiece's files are loaded and the program is
+  // simulated, so that an unwritable --out is not found only at the end.
+  std::vector<std::string> subdirs;
+  if (!o.trace.empty()) subdirs.push_back("trace");
+  if (o.snapshot_every > 0) subdirs.push_back("snapshots");
+  PrepareOutputDir("--out", o.out_dir, subdirs);
   const service::WorkpieceInputs in =
       service::WorkpieceFromProto(job.job.workpiece(), job.base_dir);
   const auto model = service::BuildModel(in);
@@ -94,11 +100,6 @@ int RunSimulate(const SimulateOptions& o) {
     traced[k] = 1;
   }
   const std::filesystem::path out(o.out_dir);
-  std::error_code ec;
-  std::filesystem::create_directories(out, ec);
-  if (ec) ThrowInvalid(o.out_dir, "cannot be created: " + ec.message());
-  if (!o.trace.empty()) std::filesystem::create_directories(out / "trace");
-  if (o.snapshot_every > 0) std::filesystem::create_directories(out / "snapshots");
 
   t0 = Clock::now();
   service::SimulationHooks hooks;
