@@ -683,6 +683,42 @@ TEST(Process, FindsTheWheelInsideThePartWhereverItIs) {
   EXPECT_EQ(state.d_mm, MakeSurfelState(*m).d_mm);  // measured only (no dwell): nothing removed
 }
 
+TEST(ProblemRegions, ARegionRunsOnAcrossTheSeamOfTwoPatches) {
+  // Two plates side by side, sharing the edge x = 50 (as two faces of a part do), and two
+  // undercut areas: the rectangle [40, 60] x [20, 30] across the seam, and [80, 90] x [5, 10]
+  // on the second plate alone. Two regions, the first of 200 mm^2 centred on (50, 25): the seam
+  // must not cut it in two.
+  NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
+  for (auto& cp : right.control_points) cp.x() += 50;
+  const NurbsPatch a(left, "patches[0]"), b(right, "patches[1]");
+  const SurfacePatch* patches[] = {&a, &b};
+  StockSpec stock;
+  stock.uniform_allowance_mm = 0.01;
+  const auto m = BuildWorkpieceModel(std::span(patches, 2), {0.5, 0.25}, stock);
+  SurfelState state = MakeSurfelState(*m);
+  auto in = [](const Eigen::Vector3f& p, double x0, double x1, double y0, double y1) {
+    return p.x() >= x0 && p.x() <= x1 && p.y() >= y0 && p.y() <= y1;
+  };
+  double area_a = 0, area_b = 0;  // of the surfels in each rectangle
+  for (size_t i = 0; i < m->size(); ++i) {
+    const Eigen::Vector3f& p = m->p_WB[i];
+    const bool is_a = in(p, 40, 60, 20, 30), is_b = in(p, 80, 90, 5, 10);
+    if (is_a || is_b) state.d_mm[i] = 0.2f;
+    area_a += is_a ? m->area_mm2[i] : 0.0;
+    area_b += is_b ? m->area_mm2[i] : 0.0;
+  }
+  EXPECT_NEAR(area_a, 200, 20);  // the rectangles' areas, give or take a row of surfels
+  EXPECT_NEAR(area_b, 50, 10);
+  const std::vector<int32_t> never(m->size(), -1);
+  const auto regions = FindProblemRegions(*m, state, {-0.05, 0.05}, {}, never, never);
+  ASSERT_EQ(regions.size(), 2u);
+  EXPECT_EQ(regions[0].kind, ErrorClass::kUndercut);
+  EXPECT_NEAR(regions[0].area_mm2, area_a, 1e-6 * area_a);  // all of it, both sides of the seam
+  EXPECT_NEAR(regions[0].centroid_mm.x(), 50, 0.3);
+  EXPECT_NEAR(regions[0].centroid_mm.y(), 25, 0.3);
+  EXPECT_NEAR(regions[1].area_mm2, area_b, 1e-6 * area_b);
+}
+
 TEST(Process, ATiltedWheelPressesPastTheGridButCollidesWithNothing) {
   // The wheel tilted 10 degrees about the belt direction on a flat plate, pressed with 20 N: its
   // edge digs in, and the contact is longer than the default grid (2 x 7.1 mm). That is no

@@ -1301,6 +1301,38 @@ std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const
     }
     return Classify(state.d_mm[i], band);
   };
+  // Patches meet at shared edges, where each has boundary surfels along the same curve but no
+  // neighbour lists cross: problem boundary surfels of any patches within 0.75 of the grid
+  // spacing of each other are linked, so a region runs on across the seam. A sorted hash of
+  // their cells (of the link length) finds them.
+  std::vector<float> grid_radius;
+  for (size_t i = 0; i < model.grid_surfel_count; i += 1 + model.grid_surfel_count / 4096) {
+    grid_radius.push_back(model.radius_mm[i]);
+  }
+  double link_mm = 0;
+  if (!grid_radius.empty()) {
+    std::nth_element(grid_radius.begin(), grid_radius.begin() + grid_radius.size() / 2,
+                     grid_radius.end());
+    link_mm = 0.75 * std::sqrt(2.0) * grid_radius[grid_radius.size() / 2];
+  }
+  auto seam_cell = [&](const Eigen::Vector3f& p) {
+    return Eigen::Vector3d((p.cast<double>() / link_mm).array().floor()).cast<int64_t>().eval();
+  };
+  auto seam_key = [](const Eigen::Matrix<int64_t, 3, 1>& c) {
+    const uint64_t m = (1u << 21) - 1;
+    return (static_cast<uint64_t>(c.x()) & m) | ((static_cast<uint64_t>(c.y()) & m) << 21) |
+           ((static_cast<uint64_t>(c.z()) & m) << 42);
+  };
+  std::vector<std::pair<uint64_t, uint32_t>> seam;  // (cell key, surfel), sorted
+  if (link_mm > 0 && model.patches.size() > 1) {
+    for (size_t i = model.grid_surfel_count; i < n; ++i) {
+      const ErrorClass c = cls(i);
+      if (c == ErrorClass::kUndercut || c == ErrorClass::kGouge) {
+        seam.emplace_back(seam_key(seam_cell(model.p_WB[i])), static_cast<uint32_t>(i));
+      }
+    }
+    std::sort(seam.begin(), seam.end());
+  }
   for (size_t s = 0; s < n; ++s) {
     const ErrorClass c = cls(s);
     if (seen[s] || (c != ErrorClass::kUndercut && c != ErrorClass::kGouge)) continue;
@@ -1335,6 +1367,23 @@ std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const
       for (uint32_t k = model.extra_dependents_offset[i]; k < model.extra_dependents_offset[i + 1];
            ++k) {
         visit(static_cast<int32_t>(model.extra_dependents[k]));
+      }
+      if (i >= model.grid_surfel_count && !seam.empty()) {
+        const Eigen::Vector3f& base = model.p_WB[i];
+        const Eigen::Matrix<int64_t, 3, 1> cell = seam_cell(base);
+        for (int64_t dz = -1; dz <= 1; ++dz) {
+          for (int64_t dy = -1; dy <= 1; ++dy) {
+            for (int64_t dx = -1; dx <= 1; ++dx) {
+              const uint64_t key = seam_key(cell + Eigen::Matrix<int64_t, 3, 1>(dx, dy, dz));
+              auto at = std::lower_bound(seam.begin(), seam.end(), std::make_pair(key, 0u));
+              for (; at != seam.end() && at->first == key; ++at) {
+                if ((model.p_WB[at->second] - base).norm() <= link_mm) {
+                  visit(static_cast<int32_t>(at->second));
+                }
+              }
+            }
+          }
+        }
       }
     }
     r.centroid_mm = weight > 0 ? Eigen::Vector3d(sum / weight) : Eigen::Vector3d(plain / r.surfels);

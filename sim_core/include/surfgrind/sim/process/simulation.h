@@ -202,7 +202,9 @@ struct ProblemRegion {
   int first_contact = -1, last_contact = -1;  // contact points that touched it (-1: none)
 };
 
-// Connected problem regions of the toleranced surfels (patch_toleranced[patch] != 0).
+// Connected problem regions of the toleranced surfels (patch_toleranced[patch] != 0), over the
+// surfel neighbours and across the seams where patches meet (their boundary surfels within 0.75
+// grid spacings of each other).
 std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const SurfelState& state,
                                               const ToleranceBand& band,
                                               const std::vector<uint8_t>& patch_toleranced,
