@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cmath>
 #include <string>
+#include <vector>
 
 #include "surfgrind/service/job.h"
 #include "surfgrind/service/report.h"
@@ -14,6 +15,21 @@ namespace {
 
 // Errors are float; 0.1 um is far below any tolerance and prints without float noise.
 double RoundUm(double mm) { return std::round(mm * 1e4) / 1e4; }
+
+// The assessment of the toleranced patches' surfels alone.
+sim::Assessment AssessToleranced(const sim::WorkpieceModel& model, const sim::SurfelState& state,
+                                 const std::vector<uint8_t>& toleranced,
+                                 const sim::ToleranceBand& band) {
+  std::vector<float> d_mm, area_mm2;
+  d_mm.reserve(model.size());
+  area_mm2.reserve(model.size());
+  for (size_t i = 0; i < model.size(); ++i) {
+    if (!toleranced[model.patch_id[i]]) continue;
+    d_mm.push_back(state.d_mm[i]);
+    area_mm2.push_back(model.area_mm2[i]);
+  }
+  return sim::Assess(d_mm, area_mm2, band);
+}
 
 }  // namespace
 
@@ -119,16 +135,10 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   const double simulate_ms = ms_since(t0);
   t0 = Clock::now();
 
-  // Post analysis over the toleranced patches.
-  sim::SurfelArray<float> d_tol(state.d_mm), area_tol(model.area_mm2);
-  for (size_t i = 0; i < model.size(); ++i) {
-    if (!job.toleranced[model.patch_id[i]]) {
-      d_tol[i] = 0.0f;  // counts as ok; carries no area
-      area_tol[i] = 0.0f;
-    }
-  }
+  // Post analysis: `a` over every surfel (the model report), `at` over the toleranced patches'
+  // surfels alone (the verdict, result.error and result.classes).
   const sim::Assessment a = sim::Assess(state.d_mm, model.area_mm2, band);
-  const sim::Assessment at = sim::Assess(d_tol, area_tol, band);
+  const sim::Assessment at = AssessToleranced(model, state, job.toleranced, band);
   const auto regions = sim::FindProblemRegions(model, state, band, job.toleranced,
                                                simulation.first_touch(), simulation.last_touch());
 
@@ -191,8 +201,8 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
                                     ? sim::Histogram(state.d_mm, a.min_mm, a.max_mm, 40)
                                     : sim::ErrorHistogram{};
   *result.mutable_model() = MakeModelReport(model, a, h, band);
-  *result.mutable_error() = result.model().error();
-  *result.mutable_classes() = result.model().classes();
+  FillAssessment(at, result.mutable_error(), result.mutable_classes());
+  if (at.with_stock() == 0) result.clear_error();  // no toleranced surfel has an error to give
   auto* t = result.mutable_timings();
   t->set_simulate_ms(simulate_ms);
   t->set_per_contact_point_us(out.points_done == 0 ? 0 : 1000 * simulate_ms / out.points_done);

@@ -1,13 +1,17 @@
 // The cell and the program at the edge: examples/plate_pass.json is accepted as written, and
-// every bad program gets an error that names the field.
+// every bad program gets an error that names the field. Then the simulation's result: what its
+// statistics cover and which warnings it gives.
 #include "surfgrind/service/process.h"
 
 #include <gtest/gtest.h>
 
 #include <fstream>
 #include <sstream>
+#include <utility>
+#include <vector>
 
 #include "surfgrind/service/job.h"
+#include "surfgrind/service/simulate.h"
 #include "surfgrind/sim/error.h"
 
 namespace surfgrind::service {
@@ -136,6 +140,113 @@ TEST(Cell, RejectsAPoissonRatioOfOneHalf) {
 TEST(Cell, RejectsANonPositiveBeltSpeed) {
   Expect(Replace(PlatePass(), R"("speedMPerS": 20)", R"("speedMPerS": 0)"), "cell.belt.speedMPerS",
          "expected > 0");
+}
+
+// ---------------------------------------------------------------------------------------------
+// The simulation's result.
+
+// A 100 x 50 mm plate at z = 0 in two patches, x 0..50 (patch 0) and x 50..100 (patch 1), with
+// 0.2 mm of stock, sampled at 1 mm; the plate pass's cell (20 N, 10 mm/s, 20 m/s: a groove about
+// 0.045 mm deep). Each path runs along x at y = 25 on the stock (z = 0.2) through the given x.
+struct PathSpec {
+  std::string name;
+  std::vector<double> x_mm;
+};
+
+std::string TwoPatchJob(const std::string& tolerance, const std::vector<PathSpec>& paths) {
+  auto patch = [](int x0, int x1) {
+    const std::string a = std::to_string(x0), b = std::to_string(x1);
+    return R"({ "degreeU": 1, "degreeV": 1, "countU": 2, "countV": 2,
+      "knotsU": [0, 0, 1, 1], "knotsV": [0, 0, 1, 1],
+      "controlPointsMm": [ {"x": )" +
+           a + R"(, "y": 0, "z": 0}, {"x": )" + b + R"(, "y": 0, "z": 0}, {"x": )" + a +
+           R"(, "y": 50, "z": 0}, {"x": )" + b + R"(, "y": 50, "z": 0} ] })";
+  };
+  std::string program;
+  for (const PathSpec& p : paths) {
+    std::string points;
+    for (double x : p.x_mm) {
+      points += std::string(points.empty() ? "" : ",") + R"({ "positionMm": {"x": )" +
+                FormatNumber(x) + R"(, "y": 25, "z": 0.2},
+        "orientation": {"w": 1, "x": 0, "y": 0, "z": 0}, "forceN": 20, "feedMmPerS": 10 })";
+    }
+    program += std::string(program.empty() ? "" : ",") + R"({ "name": ")" + p.name +
+               R"(", "points": [)" + points + "] }";
+  }
+  return R"({ "workpiece": { "design": { "patches": [ )" + patch(0, 50) + ", " + patch(50, 100) +
+         R"( ] },
+    "stock": { "uniformAllowanceMm": 0.2 }, "sampling": { "spacingMm": 1 } },
+  "tolerance": )" +
+         tolerance + R"(,
+  "cell": {
+    "wheel": { "radiusMm": 50, "widthMm": 25, "edgeRadiusMm": 3, "youngsModulusMpa": 10,
+               "poissonRatio": 0.45, "rubberThicknessMm": 20, "contactModel": "ELASTIC_LAYER" },
+    "belt": { "speedMPerS": 20, "gritFactor": 1.0 },
+    "process": { "removalCoefficientMm2PerN": 2.5e-5, "pressureExponent": 1.0 } },
+  "program": { "name": "test", "paths": [ )" +
+         program + " ] } }";
+}
+
+struct Simulated {
+  std::shared_ptr<const sim::WorkpieceModel> model;
+  PreparedSimulation prepared;
+  v1::SimulationResult result;
+};
+
+Simulated SimulateJob(const std::string& json) {
+  const v1::Job job = ParseJobJson(json, "job.json");
+  const WorkpieceInputs in = WorkpieceFromProto(job.workpiece(), ".");
+  Simulated s;
+  s.model = BuildModel(in);
+  s.prepared = PrepareSimulation(job, *s.model, in.patches.size(), ".");
+  s.result = Simulate(*s.model, s.prepared, {}).result;
+  return s;
+}
+
+size_t SurfelsOfPatch(const sim::WorkpieceModel& model, uint32_t patch) {
+  size_t n = 0;
+  for (size_t i = 0; i < model.size(); ++i) n += model.patch_id[i] == patch;
+  return n;
+}
+
+// The band [0.19, 0.3] holds the untouched stock (0.2) but not the groove (about 0.155), which
+// the pass from x = 5 to 30 cuts into patch 0 alone (the contact reaches about 7 mm past it).
+constexpr const char* kGrooveBand = R"({ "lowerMm": 0.19, "upperMm": 0.3)";
+
+TEST(SimulationResult, ClassesAndErrorCoverOnlyTheTolerancedPatches) {
+  const Simulated s = SimulateJob(
+      TwoPatchJob(std::string(kGrooveBand) + R"(, "patchIds": [1] })", {{"groove", {5, 30}}}));
+  const v1::SimulationResult& r = s.result;
+  // Patch 1 is untouched: every one of its surfels keeps its 0.2 mm of stock, in the band.
+  EXPECT_EQ(r.verdict(), v1::PASS) << r.reasons_size();
+  EXPECT_EQ(r.classes().ok_count(), SurfelsOfPatch(*s.model, 1));
+  EXPECT_EQ(r.classes().undercut_count(), 0u);
+  EXPECT_EQ(r.classes().gouge_count(), 0u);
+  EXPECT_EQ(r.classes().no_stock_count(), 0u);
+  EXPECT_NEAR(r.classes().total_area_mm2(), 50 * 50, 0.01 * 2500);
+  EXPECT_NEAR(r.classes().ok_area_share(), 1, 1e-9);
+  EXPECT_NEAR(r.error().min_mm(), 0.2, 1e-6);
+  EXPECT_NEAR(r.error().max_mm(), 0.2, 1e-6);
+  EXPECT_NEAR(r.error().mean_mm(), 0.2, 1e-6);
+  EXPECT_NEAR(r.error().rms_mm(), 0.2, 1e-6);
+  // The model report keeps every surfel: the groove in patch 0 is there.
+  EXPECT_EQ(r.model().surfel_count(), s.model->size());
+  EXPECT_GT(r.model().classes().gouge_count(), 0u);
+  EXPECT_NEAR(r.model().classes().total_area_mm2(), 100 * 50, 0.01 * 5000);
+  EXPECT_LT(r.model().error().min_mm(), 0.19);
+}
+
+TEST(SimulationResult, ClassesAndErrorCoverEveryPatchWhenNoneIsNamed) {
+  const Simulated s =
+      SimulateJob(TwoPatchJob(std::string(kGrooveBand) + " }", {{"groove", {5, 30}}}));
+  const v1::SimulationResult& r = s.result;
+  EXPECT_EQ(r.verdict(), v1::REJECTED);
+  EXPECT_GT(r.classes().gouge_count(), 0u);
+  EXPECT_EQ(r.classes().ok_count() + r.classes().gouge_count() + r.classes().undercut_count(),
+            s.model->size());
+  EXPECT_NEAR(r.classes().total_area_mm2(), 100 * 50, 0.01 * 5000);
+  EXPECT_LT(r.error().min_mm(), 0.19);
+  EXPECT_NEAR(r.error().max_mm(), 0.2, 1e-6);
 }
 
 }  // namespace
