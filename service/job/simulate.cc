@@ -1,5 +1,6 @@
 #include "surfgrind/service/simulate.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <string>
@@ -86,21 +87,36 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   std::vector<double> fmin(paths, INFINITY), fmax(paths, 0), fsum(paths, 0);
   std::vector<uint32_t> fcount(paths, 0);
   uint32_t no_contact = 0, collisions = 0;
+  // Collected and sorted by contact point at the end: a run of no-contact points is only known
+  // when it ends.
+  std::vector<sim::SimulationWarning> warnings;
   sim::RunOptions run;
   run.band = band;
   run.progress_every = hooks.progress_every;
   run.trace = hooks.trace;
   run.on_progress = hooks.on_progress;
-  auto warn = [&](int point, std::string what) {
-    auto* w = result.add_warnings();
-    w->set_contact_point(point);
-    w->set_what(std::move(what));
+  auto warn = [&](int point, std::string what) { warnings.push_back({point, std::move(what)}); };
+  // The open run of consecutive no-contact points within one path: [run_first, run_last].
+  int run_first = -1, run_last = -1;
+  auto close_run = [&] {
+    if (run_first < 0) return;
+    const int n = run_last - run_first + 1;
+    warn(run_first, n == 1 ? "no contact at contact point " + std::to_string(run_first) +
+                                 " of path '" + program.path_names[job.path_of[run_first]] + "'"
+                           : "no contact at contact points " + std::to_string(run_first) + " to " +
+                                 std::to_string(run_last) + " of path '" +
+                                 program.path_names[job.path_of[run_first]] + "' (" +
+                                 std::to_string(n) + " points)");
+    run_first = run_last = -1;
   };
   run.on_point = [&](size_t k, const sim::ContactPointResult& r) {
     const int idx = static_cast<int>(k);
     const int path = job.path_of[k];
+    if (run_first >= 0 && (!r.no_contact || job.path_of[run_first] != path)) close_run();
     if (r.no_contact) {
       ++no_contact;
+      if (run_first < 0) run_first = idx;
+      run_last = idx;
     } else {
       fmin[path] = std::min(fmin[path], r.force_n);
       fmax[path] = std::max(fmax[path], r.force_n);
@@ -131,6 +147,16 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   };
   auto t0 = Clock::now();
   sim::RunProgram(simulation, points, run);
+  close_run();
+  std::stable_sort(warnings.begin(), warnings.end(),
+                   [](const sim::SimulationWarning& x, const sim::SimulationWarning& y) {
+                     return x.contact_point < y.contact_point;
+                   });
+  for (sim::SimulationWarning& w : warnings) {
+    auto* pw = result.add_warnings();
+    pw->set_contact_point(w.contact_point);
+    pw->set_what(std::move(w.what));
+  }
   out.completed = out.points_done == points.size();
   const double simulate_ms = ms_since(t0);
   t0 = Clock::now();

@@ -249,5 +249,41 @@ TEST(SimulationResult, ClassesAndErrorCoverEveryPatchWhenNoneIsNamed) {
   EXPECT_NEAR(r.error().max_mm(), 0.2, 1e-6);
 }
 
+std::vector<std::pair<int, std::string>> WarningsWith(const v1::SimulationResult& r,
+                                                      const std::string& part) {
+  std::vector<std::pair<int, std::string>> out;
+  for (const v1::Warning& w : r.warnings()) {
+    if (w.what().find(part) != std::string::npos) out.emplace_back(w.contact_point(), w.what());
+  }
+  return out;
+}
+
+TEST(SimulationResult, WarnsOncePerRunOfNoContactPointsWithinAPath) {
+  // Two paths in the air off the plate's x = 0 edge (the footprint reaches about 8 mm), 10 mm
+  // each at 0.25 mm steps: contact points 0..40 and 41..81. Then a pass on the plate (82..162)
+  // and one that runs off its x = 100 edge to x = 150, contact points 163..403.
+  const Simulated s = SimulateJob(TwoPatchJob(
+      R"({ "lowerMm": -1, "upperMm": 1 })",
+      {{"air-1", {-40, -30}}, {"air-2", {-40, -30}}, {"pass", {10, 30}}, {"exit", {90, 150}}}));
+  const v1::SimulationResult& r = s.result;
+  ASSERT_EQ(r.contact_points(), 404u);
+  const auto runs = WarningsWith(r, "no contact");
+  ASSERT_EQ(runs.size(), 3u);
+  EXPECT_EQ(runs[0].first, 0);
+  EXPECT_EQ(runs[0].second, "no contact at contact points 0 to 40 of path 'air-1' (41 points)");
+  EXPECT_EQ(runs[1].first, 41);
+  EXPECT_EQ(runs[1].second, "no contact at contact points 41 to 81 of path 'air-2' (41 points)");
+  // The exit run starts where the wheel leaves the plate: between x = 100 and about 110.
+  const int first = runs[2].first;
+  ASSERT_GE(first, 163);
+  const double x = s.prepared.points[first].p_WC.x();
+  EXPECT_GT(x, 100);
+  EXPECT_LT(x, 100 + std::sqrt(2 * 50 * 0.5) + 3);
+  EXPECT_EQ(runs[2].second, "no contact at contact points " + std::to_string(first) +
+                                " to 403 of path 'exit' (" + std::to_string(404 - first) +
+                                " points)");
+  EXPECT_EQ(r.no_contact_points(), 41u + 41u + static_cast<uint32_t>(404 - first));
+}
+
 }  // namespace
 }  // namespace surfgrind::service
