@@ -6,8 +6,22 @@
 #include "surfgrind/sim/error.h"
 
 namespace surfgrind::service {
+using internal::AtLeast;
+using internal::AtMost;
 using internal::Finite;
 using internal::Positive;
+using internal::WithinMagnitude;
+namespace {
+
+// Positive and within [lo, hi], else an error naming the field with the value and the bound.
+double PositiveWithin(double x, double lo, double hi, const std::string& field,
+                      const std::string& unit) {
+  Positive(x, field);
+  AtLeast(x, lo, field, unit);
+  return AtMost(x, hi, field, unit);
+}
+
+}  // namespace
 
 CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base_dir,
                          const std::string& field) {
@@ -15,15 +29,19 @@ CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base
   const std::string wf = field + ".wheel";
   if (!cell.has_wheel()) ThrowInvalid(wf, "is required");
   const v1::Wheel& w = cell.wheel();
-  in.wheel.radius_mm = Positive(w.radius_mm(), wf + ".radiusMm");
-  in.wheel.width_mm = Positive(w.width_mm(), wf + ".widthMm");
+  in.wheel.radius_mm = PositiveWithin(w.radius_mm(), limits::kMinWheelSizeMm,
+                                      limits::kMaxWheelRadiusMm, wf + ".radiusMm", " mm");
+  in.wheel.width_mm = PositiveWithin(w.width_mm(), limits::kMinWheelSizeMm,
+                                     limits::kMaxWheelWidthMm, wf + ".widthMm", " mm");
   in.wheel.edge_radius_mm = Finite(w.edge_radius_mm(), wf + ".edgeRadiusMm");
   if (w.edge_radius_mm() < 0 || w.edge_radius_mm() > 0.5 * w.width_mm()) {
     ThrowInvalid(wf + ".edgeRadiusMm",
                  "is " + FormatNumber(w.edge_radius_mm()) +
                      ", expected 0 to widthMm / 2 = " + FormatNumber(0.5 * w.width_mm()));
   }
-  in.wheel.youngs_modulus_mpa = Positive(w.youngs_modulus_mpa(), wf + ".youngsModulusMpa");
+  in.wheel.youngs_modulus_mpa =
+      PositiveWithin(w.youngs_modulus_mpa(), limits::kMinYoungsModulusMpa,
+                     limits::kMaxYoungsModulusMpa, wf + ".youngsModulusMpa", " MPa");
   const double nu = Finite(w.poisson_ratio(), wf + ".poissonRatio");
   if (!(nu >= 0 && nu < 0.5)) {
     ThrowInvalid(wf + ".poissonRatio", "is " + FormatNumber(nu) + ", expected 0 <= nu < 0.5");
@@ -49,12 +67,21 @@ CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base
   } else {
     in.wheel.rubber_thickness_mm = INFINITY;
   }
+  if (std::isfinite(in.wheel.rubber_thickness_mm) &&
+      in.wheel.rubber_thickness_mm > in.wheel.radius_mm) {
+    ThrowInvalid(wf + ".rubberThicknessMm", "is " + FormatNumber(in.wheel.rubber_thickness_mm) +
+                                                " mm, thicker than the wheel's radius radiusMm = " +
+                                                FormatNumber(in.wheel.radius_mm) + " mm");
+  }
 
   const std::string bf = field + ".belt";
   if (!cell.has_belt()) ThrowInvalid(bf, "is required");
   const v1::Belt& b = cell.belt();
-  in.process.belt_speed_mm_s = 1000.0 * Positive(b.speed_m_per_s(), bf + ".speedMPerS");
-  in.process.grit_factor = Positive(b.grit_factor(), bf + ".gritFactor");
+  in.process.belt_speed_mm_s =
+      1000.0 * AtMost(Positive(b.speed_m_per_s(), bf + ".speedMPerS"), limits::kMaxBeltSpeedMPerS,
+                      bf + ".speedMPerS", " m/s");
+  in.process.grit_factor = AtMost(Positive(b.grit_factor(), bf + ".gritFactor"),
+                                  limits::kMaxGritFactor, bf + ".gritFactor", "");
   if (b.wear().has_wear_volume_mm3()) {
     in.process.wear_volume_mm3 = Positive(b.wear().wear_volume_mm3(), bf + ".wear.wearVolumeMm3");
   }
@@ -65,10 +92,14 @@ CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base
   const std::string pf = field + ".process";
   if (!cell.has_process()) ThrowInvalid(pf, "is required");
   const v1::Process& p = cell.process();
+  const std::string ca = pf + ".removalCoefficientMm2PerN";
   in.process.removal_coefficient_mm2_per_n =
-      Positive(p.removal_coefficient_mm2_per_n(), pf + ".removalCoefficientMm2PerN");
+      AtMost(Positive(p.removal_coefficient_mm2_per_n(), ca), limits::kMaxRemovalCoefficientMm2PerN,
+             ca, " mm^2/N");
   if (p.has_pressure_exponent()) {
-    in.process.pressure_exponent = Positive(p.pressure_exponent(), pf + ".pressureExponent");
+    in.process.pressure_exponent =
+        AtMost(Positive(p.pressure_exponent(), pf + ".pressureExponent"),
+               limits::kMaxPressureExponent, pf + ".pressureExponent", "");
   }
   in.process.gridding =
       p.gridding() == v1::KRIGING ? sim::Gridding::kKriging : sim::Gridding::kShepard;
@@ -130,9 +161,14 @@ ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& fi
       const std::string f = pf + ".points[" + std::to_string(j) + "]";
       sim::PathPoint pp;
       if (!p.has_position_mm()) ThrowInvalid(f + ".positionMm", "is required");
-      pp.p_WC = {Finite(p.position_mm().x(), f + ".positionMm.x"),
-                 Finite(p.position_mm().y(), f + ".positionMm.y"),
-                 Finite(p.position_mm().z(), f + ".positionMm.z")};
+      auto coordinate = [&](double v, const char* axis) {
+        return WithinMagnitude(v, limits::kMaxPositionMm, f + ".positionMm." + axis, " mm");
+      };
+      pp.p_WC = {coordinate(p.position_mm().x(), "x"), coordinate(p.position_mm().y(), "y"),
+                 coordinate(p.position_mm().z(), "z")};
+      auto angle = [&](double v, const std::string& name) {
+        return WithinMagnitude(v, limits::kMaxAngleDeg, f + name, " degrees");
+      };
       switch (p.rotation_case()) {
         case v1::PathPoint::kOrientation: {
           const auto& q = p.orientation();
@@ -140,12 +176,14 @@ ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& fi
           break;
         }
         case v1::PathPoint::kAbcDeg:
-          pp.q_WC =
-              sim::FromKukaAbcDeg(p.abc_deg().a(), p.abc_deg().b(), p.abc_deg().c(), f + ".abcDeg");
+          pp.q_WC = sim::FromKukaAbcDeg(angle(p.abc_deg().a(), ".abcDeg.a"),
+                                        angle(p.abc_deg().b(), ".abcDeg.b"),
+                                        angle(p.abc_deg().c(), ".abcDeg.c"), f + ".abcDeg");
           break;
         case v1::PathPoint::kWprDeg:
-          pp.q_WC = sim::FromFanucWprDeg(p.wpr_deg().w(), p.wpr_deg().p(), p.wpr_deg().r(),
-                                         f + ".wprDeg");
+          pp.q_WC = sim::FromFanucWprDeg(angle(p.wpr_deg().w(), ".wprDeg.w"),
+                                         angle(p.wpr_deg().p(), ".wprDeg.p"),
+                                         angle(p.wpr_deg().r(), ".wprDeg.r"), f + ".wprDeg");
           break;
         case v1::PathPoint::ROTATION_NOT_SET:
           ThrowInvalid(f + ".orientation", "is required (or abcDeg, or wprDeg)");
@@ -156,6 +194,7 @@ ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& fi
           pp.force_n = Finite(p.force_n(), f + ".forceN");
           if (pp.force_n < 0)
             ThrowInvalid(f + ".forceN", "is " + FormatNumber(pp.force_n) + ", expected >= 0");
+          AtMost(pp.force_n, limits::kMaxForceN, f + ".forceN", " N");
           break;
         case v1::PathPoint::kInfeedMm:
           pp.force_control = false;
@@ -163,11 +202,14 @@ ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& fi
           if (pp.infeed_mm < 0) {
             ThrowInvalid(f + ".infeedMm", "is " + FormatNumber(pp.infeed_mm) + ", expected >= 0");
           }
+          // No wheel has rubber this thick; CheckInfeed holds it to the cell's wheel.
+          AtMost(pp.infeed_mm, limits::kMaxWheelRadiusMm, f + ".infeedMm", " mm");
           break;
         case v1::PathPoint::CONTROL_NOT_SET:
           ThrowInvalid(f, "gives neither forceN (force control) nor infeedMm (position control)");
       }
-      pp.feed_mm_s = Positive(p.feed_mm_per_s(), f + ".feedMmPerS");
+      pp.feed_mm_s = PositiveWithin(p.feed_mm_per_s(), limits::kMinFeedMmPerS,
+                                    limits::kMaxFeedMmPerS, f + ".feedMmPerS", " mm/s");
       points.push_back(pp);
     }
     out.programmed_points += points.size();
@@ -192,6 +234,25 @@ void CheckReach(const ProgramInputs& program, const sim::WheelSpec& wheel,
                      "is " + FormatNumber(dist) + " mm from the workpiece; the wheel reaches " +
                          FormatNumber(reach) + " mm");
       }
+    }
+  }
+}
+
+void CheckInfeed(const ProgramInputs& program, const sim::WheelSpec& wheel,
+                 const std::string& field) {
+  const bool layer = std::isfinite(wheel.rubber_thickness_mm);
+  const double deepest = layer ? wheel.rubber_thickness_mm : wheel.radius_mm;
+  for (size_t k = 0; k < program.paths.size(); ++k) {
+    for (size_t j = 0; j < program.paths[k].size(); ++j) {
+      const sim::PathPoint& p = program.paths[k][j];
+      if (p.force_control || p.infeed_mm <= deepest) continue;
+      ThrowInvalid(
+          field + ".paths[" + std::to_string(k) + "].points[" + std::to_string(j) + "].infeedMm",
+          "is " + FormatNumber(p.infeed_mm) + " mm, deeper than " +
+              (layer ? "the wheel's rubber (cell.wheel.rubberThicknessMm = " +
+                           FormatNumber(deepest) + " mm): it would drive the hub into the part"
+                     : "the wheel's radius (cell.wheel.radiusMm = " + FormatNumber(deepest) +
+                           " mm): the wheel's centre would reach the part"));
     }
   }
 }

@@ -59,6 +59,7 @@ PreparedSimulation PrepareSimulation(const v1::Job& job, const sim::WorkpieceMod
   Eigen::Vector3d lo, hi;
   DisplacedBounds(model, state, lo, hi);
   CheckReach(p.program, p.cell.wheel, lo, hi);
+  CheckInfeed(p.program, p.cell.wheel);
   // Densify every path; contact points are numbered across the whole program.
   for (size_t k = 0; k < p.program.paths.size(); ++k) {
     for (const sim::ContactPoint& cp : sim::Densify(p.program.paths[k], p.cell.densify)) {

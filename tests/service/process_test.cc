@@ -35,8 +35,9 @@ Error ProgramError(const std::string& json) {
     const v1::Job job = ParseJobJson(json, "job.json");
     CellFromProto(job.cell(), ".");
     const ProgramInputs p = ProgramFromProto(job.program());
-    CheckReach(p, CellFromProto(job.cell(), ".").wheel, Eigen::Vector3d(0, 0, 0),
-               Eigen::Vector3d(100, 50, 0.2));
+    const sim::WheelSpec wheel = CellFromProto(job.cell(), ".").wheel;
+    CheckReach(p, wheel, Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(100, 50, 0.2));
+    CheckInfeed(p, wheel);
   } catch (const Error& e) {
     return e;
   }
@@ -130,6 +131,109 @@ TEST(Program, RejectsBothControlModesNamingTheField) {
 TEST(Program, RejectsAPointTheWheelCannotReach) {
   Expect(Replace(PlatePass(), R"({"x": 80, "y": 25, "z": 0.2})", R"({"x": 80, "y": 25, "z": 500})"),
          "program.paths[0].points[1].positionMm", "mm from the workpiece; the wheel reaches");
+}
+
+// The plate pass with the text `from` of its second point (or its cell) replaced by `to`.
+std::string WithPoint1(const std::string& from, const std::string& to) {
+  return Replace(PlatePass(), R"("forceN": 20, "feedMmPerS": 10 } ] } ] })",
+                 Replace(R"("forceN": 20, "feedMmPerS": 10 } ] } ] })", from, to));
+}
+const char* kPoint1Orientation =
+    R"({"x": 80, "y": 25, "z": 0.2}, "orientation": {"w": 1, "x": 0, "y": 0, "z": 0})";
+
+// Absurd magnitudes (a typo or a unit mix-up) overflow the removal model to Inf or NaN; each is
+// refused with the field, the value and the limit that docs/PROCESS.md gives.
+TEST(Program, RejectsAbsurdMagnitudesNamingTheFieldAndTheLimit) {
+  const std::string p1 = "program.paths[0].points[1]";
+  struct Case {
+    std::string json, where, reason;
+  };
+  const std::vector<Case> cases = {
+      {WithPoint1(R"("forceN": 20)", R"("forceN": 1e300)"), p1 + ".forceN",
+       "is 1e+300 N, far beyond any sensible value (at most 10000 N)"},
+      {WithPoint1(R"("forceN": 20)", R"("forceN": 10000.5)"), p1 + ".forceN", "at most 10000 N"},
+      {WithPoint1(R"("feedMmPerS": 10)", R"("feedMmPerS": 1e-300)"), p1 + ".feedMmPerS",
+       "far below any sensible value (at least 0.001 mm/s)"},
+      {WithPoint1(R"("feedMmPerS": 10)", R"("feedMmPerS": 1e300)"), p1 + ".feedMmPerS",
+       "at most 10000 mm/s"},
+      {WithPoint1(R"("forceN": 20)", R"("infeedMm": 1e300)"), p1 + ".infeedMm", "at most 5000 mm"},
+      // Deeper than the plate cell's 20 mm of rubber: the hub would be in the part.
+      {WithPoint1(R"("forceN": 20)", R"("infeedMm": 20.5)"), p1 + ".infeedMm",
+       "is 20.5 mm, deeper than the wheel's rubber (cell.wheel.rubberThicknessMm = 20 mm)"},
+      {Replace(PlatePass(), kPoint1Orientation,
+               R"({"x": 80, "y": 25, "z": 0.2}, "abcDeg": {"a": 1e300, "b": 0, "c": 0})"),
+       p1 + ".abcDeg.a", "expected within +-360 degrees"},
+      {Replace(PlatePass(), kPoint1Orientation,
+               R"({"x": 80, "y": 25, "z": 0.2}, "abcDeg": {"a": 0, "b": 0, "c": -361})"),
+       p1 + ".abcDeg.c", "is -361 degrees"},
+      {Replace(PlatePass(), kPoint1Orientation,
+               R"({"x": 80, "y": 25, "z": 0.2}, "wprDeg": {"w": 0, "p": 1e300, "r": 0})"),
+       p1 + ".wprDeg.p", "expected within +-360 degrees"},
+      {Replace(PlatePass(), R"({"x": 80, "y": 25, "z": 0.2})",
+               R"({"x": 80, "y": -1e300, "z": 0.2})"),
+       p1 + ".positionMm.y", "expected within +-100000 mm"},
+      {Replace(PlatePass(), R"("speedMPerS": 20)", R"("speedMPerS": 1e300)"),
+       "cell.belt.speedMPerS", "at most 200 m/s"},
+      {Replace(PlatePass(), R"("gritFactor": 1.0)", R"("gritFactor": 1e300)"),
+       "cell.belt.gritFactor", "at most 1000)"},
+      {Replace(PlatePass(), R"("removalCoefficientMm2PerN": 2.5e-5)",
+               R"("removalCoefficientMm2PerN": 1e300)"),
+       "cell.process.removalCoefficientMm2PerN", "at most 1 mm^2/N"},
+      {Replace(PlatePass(), R"("pressureExponent": 1.0)", R"("pressureExponent": 1e300)"),
+       "cell.process.pressureExponent", "at most 4)"},
+      {Replace(PlatePass(), R"("radiusMm": 50)", R"("radiusMm": 1e300)"), "cell.wheel.radiusMm",
+       "at most 5000 mm"},
+      {Replace(PlatePass(), R"("radiusMm": 50)", R"("radiusMm": 1e-300)"), "cell.wheel.radiusMm",
+       "at least 1 mm"},
+      {Replace(PlatePass(), R"("widthMm": 25)", R"("widthMm": 1e300)"), "cell.wheel.widthMm",
+       "at most 5000 mm"},
+      {Replace(PlatePass(), R"("youngsModulusMpa": 10)", R"("youngsModulusMpa": 1e300)"),
+       "cell.wheel.youngsModulusMpa", "at most 1000000 MPa"},
+      {Replace(PlatePass(), R"("youngsModulusMpa": 10)", R"("youngsModulusMpa": 1e-300)"),
+       "cell.wheel.youngsModulusMpa", "at least 0.001 MPa"},
+      {Replace(PlatePass(), R"("rubberThicknessMm": 20)", R"("rubberThicknessMm": 1e300)"),
+       "cell.wheel.rubberThicknessMm", "thicker than the wheel's radius radiusMm = 50 mm"},
+  };
+  for (const Case& c : cases) {
+    SCOPED_TRACE(c.where);
+    Expect(c.json, c.where, c.reason);
+  }
+}
+
+TEST(Program, AcceptsMagnitudesAtTheirLimits) {
+  std::string json = Replace(PlatePass(), R"("forceN": 20, "feedMmPerS": 10 },)",
+                             R"("forceN": 10000, "feedMmPerS": 0.001 },)");
+  json = Replace(json, R"("forceN": 20, "feedMmPerS": 10 } ] } ] })",
+                 R"("infeedMm": 20, "feedMmPerS": 10000 } ] } ] })");
+  json = Replace(json, kPoint1Orientation,
+                 R"({"x": 80, "y": 25, "z": 0.2}, "abcDeg": {"a": 360, "b": -360, "c": 0})");
+  json = Replace(json, R"("speedMPerS": 20)", R"("speedMPerS": 200)");
+  const v1::Job job = ParseJobJson(json, "j");
+  const CellInputs cell = CellFromProto(job.cell(), ".");
+  EXPECT_DOUBLE_EQ(cell.process.belt_speed_mm_s, 200'000.0);
+  const ProgramInputs p = ProgramFromProto(job.program());
+  EXPECT_NO_THROW(CheckInfeed(p, cell.wheel));
+  EXPECT_EQ(p.paths[0][0].force_n, 10000);
+  EXPECT_EQ(p.paths[0][0].feed_mm_s, 0.001);
+  EXPECT_EQ(p.paths[0][1].infeed_mm, 20);
+  // A = 360 and B = -360 are full turns: the identity.
+  EXPECT_NEAR(sim::AngleDeg(p.paths[0][1].q_WC, Eigen::Quaterniond::Identity()), 0, 1e-9);
+}
+
+TEST(Program, BoundsAHalfSpaceWheelsInfeedByItsRadius) {
+  // No rubber thickness: the half-space's only bound is the wheel's centre, 50 mm deep.
+  const std::string half_space =
+      Replace(PlatePass(), R"("rubberThicknessMm": 20, "contactModel": "ELASTIC_LAYER")",
+              R"("contactModel": "HALF_SPACE")");
+  auto with_infeed = [&](const std::string& mm) {
+    return Replace(half_space, R"("forceN": 20, "feedMmPerS": 10 } ] } ] })",
+                   R"("infeedMm": )" + mm + R"(, "feedMmPerS": 10 } ] } ] })");
+  };
+  Expect(with_infeed("50.5"), "program.paths[0].points[1].infeedMm",
+         "is 50.5 mm, deeper than the wheel's radius (cell.wheel.radiusMm = 50 mm)");
+  const v1::Job job = ParseJobJson(with_infeed("30"), "j");
+  EXPECT_NO_THROW(
+      CheckInfeed(ProgramFromProto(job.program()), CellFromProto(job.cell(), ".").wheel));
 }
 
 TEST(Cell, RejectsAPoissonRatioOfOneHalf) {
