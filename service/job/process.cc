@@ -155,6 +155,13 @@ ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& fi
     const v1::Path& path = program.paths(k);
     const std::string pf = field + ".paths[" + std::to_string(k) + "]";
     if (path.points_size() == 0) ThrowInvalid(pf + ".points", "is empty: a path needs a point");
+    if (path.points_size() == 1) {
+      // Densify would give its one contact point a dwell of 0 s: a touch that removes nothing.
+      ThrowInvalid(pf + ".points",
+                   "has one point" + (path.name().empty() ? "" : " (path '" + path.name() + "')") +
+                       "; a path needs at least two points: its removal follows from the path "
+                       "length and the feed");
+    }
     std::vector<sim::PathPoint> points;
     for (int j = 0; j < path.points_size(); ++j) {
       const v1::PathPoint& p = path.points(j);

@@ -17,6 +17,37 @@ namespace {
 // Errors are float; 0.1 um is far below any tolerance and prints without float noise.
 double RoundUm(double mm) { return std::round(mm * 1e4) / 1e4; }
 
+// A segment shorter than this (1 nm) is a repeated point: Densify gives it no dwell.
+constexpr double kZeroSegmentMm = 1e-6;
+
+// A warning for every programmed point that repeats its predecessor's position (a zero-length
+// segment: no dwell, so nothing is removed along it), at the point's first contact point.
+void RepeatedPointWarnings(const PreparedSimulation& job,
+                           std::vector<sim::SimulationWarning>& warnings) {
+  const auto& paths = job.program.paths;
+  size_t first = 0;  // the path's first contact point
+  for (size_t k = 0; k < paths.size(); ++k) {
+    size_t end = first;
+    while (end < job.points.size() && job.path_of[end] == static_cast<int>(k)) ++end;
+    for (size_t j = 1; j < paths[k].size(); ++j) {
+      if (!((paths[k][j].p_WC - paths[k][j - 1].p_WC).norm() < kZeroSegmentMm)) continue;
+      int at = -1;
+      for (size_t i = first; i < end; ++i) {
+        if (job.points[i].source_index == static_cast<int>(j)) {
+          at = static_cast<int>(i);
+          break;
+        }
+      }
+      warnings.push_back(
+          {at, "program.paths[" + std::to_string(k) + "].points[" + std::to_string(j) +
+                   "] (path '" + job.program.path_names[k] + "') repeats the position of point " +
+                   std::to_string(j - 1) +
+                   ": a zero-length segment, so the wheel dwells 0 s and removes nothing there"});
+    }
+    first = end;
+  }
+}
+
 // The assessment of the toleranced patches' surfels alone.
 sim::Assessment AssessToleranced(const sim::WorkpieceModel& model, const sim::SurfelState& state,
                                  const std::vector<uint8_t>& toleranced,
@@ -89,8 +120,9 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   std::vector<uint32_t> fcount(paths, 0);
   uint32_t no_contact = 0, collisions = 0;
   // Collected and sorted by contact point at the end: a run of no-contact points is only known
-  // when it ends.
+  // when it ends, and repeated points are known before the run.
   std::vector<sim::SimulationWarning> warnings;
+  RepeatedPointWarnings(job, warnings);
   sim::RunOptions run;
   run.band = band;
   run.progress_every = hooks.progress_every;

@@ -133,6 +133,24 @@ TEST(Program, RejectsAPointTheWheelCannotReach) {
          "program.paths[0].points[1].positionMm", "mm from the workpiece; the wheel reaches");
 }
 
+TEST(Program, RejectsAOnePointPathNamingIt) {
+  const v1::Job job = ParseJobJson(PlatePass(), "j");
+  v1::Program program = job.program();
+  program.mutable_paths(0)->mutable_points()->RemoveLast();
+  try {
+    ProgramFromProto(program);
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_EQ(e.code(), ErrorCode::kInvalidArgument);
+    EXPECT_EQ(e.where(), "program.paths[0].points");
+    EXPECT_NE(e.reason().find("path 'pass-1'"), std::string::npos) << e.what();
+    EXPECT_NE(e.reason().find("a path needs at least two points: its removal follows from the "
+                              "path length and the feed"),
+              std::string::npos)
+        << e.what();
+  }
+}
+
 // The plate pass with the text `from` of its second point (or its cell) replaced by `to`.
 std::string WithPoint1(const std::string& from, const std::string& to) {
   return Replace(PlatePass(), R"("forceN": 20, "feedMmPerS": 10 } ] } ] })",
@@ -387,6 +405,31 @@ TEST(SimulationResult, WarnsOncePerRunOfNoContactPointsWithinAPath) {
                                 " to 403 of path 'exit' (" + std::to_string(404 - first) +
                                 " points)");
   EXPECT_EQ(r.no_contact_points(), 41u + 41u + static_cast<uint32_t>(404 - first));
+}
+
+TEST(SimulationResult, WarnsOfARepeatedPointWithItsIndex) {
+  // 10 to 20 mm: contact points 0..39; the repeat of x = 20 is one contact point (40, from
+  // programmed point 1); programmed point 2 starts at 41; 20 to 30 mm ends at 81.
+  const Simulated s =
+      SimulateJob(TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"pass", {10, 20, 20, 30}}}));
+  const v1::SimulationResult& r = s.result;
+  ASSERT_EQ(r.contact_points(), 82u);
+  const auto repeats = WarningsWith(r, "repeats the position");
+  ASSERT_EQ(repeats.size(), 1u);
+  EXPECT_EQ(repeats[0].first, 41);
+  EXPECT_EQ(repeats[0].second,
+            "program.paths[0].points[2] (path 'pass') repeats the position of point 1: a "
+            "zero-length segment, so the wheel dwells 0 s and removes nothing there");
+  EXPECT_EQ(r.verdict(), v1::PASS);
+}
+
+TEST(SimulationResult, ListsWarningsInContactPointOrder) {
+  const Simulated s = SimulateJob(TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })",
+                                              {{"air", {-40, -30}}, {"pass", {10, 20, 20, 30}}}));
+  ASSERT_GE(s.result.warnings_size(), 2);
+  for (int k = 1; k < s.result.warnings_size(); ++k) {
+    EXPECT_LE(s.result.warnings(k - 1).contact_point(), s.result.warnings(k).contact_point());
+  }
 }
 
 }  // namespace

@@ -55,9 +55,9 @@ struct ProgramInputs {
   size_t programmed_points = 0;
 };
 
-// Rejects an empty program or path, NaNs, bad quaternions (norm off by more than 1e-3), a feed
-// <= 0, a force < 0, a negative infeed, both or neither control mode, and magnitudes past the
-// limits above (an infeed past kMaxWheelRadiusMm: no wheel has rubber
+// Rejects an empty program, a path of fewer than two points, NaNs, bad quaternions (norm off by
+// more than 1e-3), a feed <= 0, a force < 0, a negative infeed, both or neither control mode,
+// and magnitudes past the limits above (an infeed past kMaxWheelRadiusMm: no wheel has rubber
 // that thick), naming the field (program.paths[0].points[12].orientation).
 ProgramInputs ProgramFromProto(const v1::Program& program, const std::string& field = "program");
 
