@@ -30,6 +30,7 @@ struct SimulateOptions {
   int progress_every = 100;  // online assessment every N points
   bool json = false;
   bool quiet = false;
+  bool exit_by_verdict = false;  // exit 7 when the verdict is REJECTED (default: 0 either way)
 };
 
 // `surfgrind simulate JOB.json --out DIR [--trace K,...] [--snapshot-every N]`.

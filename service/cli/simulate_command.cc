@@ -66,6 +66,9 @@ void AddSimulateCommand(CLI::App& app, SimulateOptions& o) {
       ->check(CLI::PositiveNumber);
   cmd->add_flag("--json", o.json, "Print the result JSON on stdout instead of the summary");
   cmd->add_flag("-q,--quiet", o.quiet, "Print nothing on success");
+  cmd->add_flag("--exit-by-verdict", o.exit_by_verdict,
+                "Exit 7 when the verdict is REJECTED (default: exit 0 whatever the verdict; it is "
+                "in result.json and the summary)");
 }
 
 int RunSimulate(const SimulateOptions& o) {
@@ -189,6 +192,8 @@ int RunSimulate(const SimulateOptions& o) {
     std::printf("  timings    %.1f us per contact point, total %.1f ms\n",
                 t->per_contact_point_us(), t->total_ms());
   }
+  // Exit 0 whatever the verdict unless asked: scripts rely on it (the verdict is in result.json).
+  if (o.exit_by_verdict && result.verdict() != v1::PASS) return service::kExitRejected;
   return service::kExitOk;
 }
 
