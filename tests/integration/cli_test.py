@@ -6,6 +6,8 @@ import argparse
 import json
 import math
 import os
+import shutil
+import stat
 import struct
 import subprocess
 import sys
@@ -28,8 +30,26 @@ PLATE = {
 }
 
 
-def run_cli(*args):
-    return subprocess.run([ARGS.cli, *args], capture_output=True, text=True, timeout=300)
+def run_cli(*args, prefix=()):
+    return subprocess.run([*prefix, ARGS.cli, *args], capture_output=True, text=True, timeout=300)
+
+
+def unprivileged_prefix(test):
+    """The command prefix that runs the CLI without the power to ignore file permissions: none
+    for a normal user; as root (who reads and writes whatever the mode bits say), setpriv to
+    nobody. Skips the test where neither is possible."""
+    if os.geteuid() != 0:
+        return []
+    setpriv = shutil.which("setpriv")
+    prefix = [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"] if setpriv else None
+    if not prefix or subprocess.run([*prefix, "true"], capture_output=True).returncode != 0:
+        test.skipTest("running as root without a working setpriv to drop the privilege")
+    return prefix
+
+
+def position(text, at):
+    """1-based line and column of text[at], as an editor shows them."""
+    return text.count("\n", 0, at) + 1, at - text.rfind("\n", 0, at)
 
 
 def write_binary_stl(path, triangles):
@@ -354,6 +374,163 @@ class BadInput(Workdir):
         job = json.loads(json.dumps(PLATE))
         job["workpiece"]["design"] = {"stepFile": "junk.step"}
         self.expect_error(job, 3, "workpiece.design.stepFile", "junk.step")
+
+
+class OutputFolder(Workdir):
+    """--out is created and checked before the job's files are loaded and the work is done."""
+
+    def plate_pass_with_missing_stock(self):
+        # Loading this workpiece fails (exit 4), so an --out error proves it came first.
+        with open(os.path.join(ARGS.source, "examples/plate_pass.json")) as f:
+            job = json.load(f)
+        job["workpiece"]["stock"] = {"meshFile": "missing.stl"}
+        return self.job(job)
+
+    def test_out_under_a_regular_file_is_reported_before_loading(self):
+        job = self.plate_pass_with_missing_stock()
+        blocker = os.path.join(self.dir, "file.txt")
+        open(blocker, "w").close()
+        out = os.path.join(blocker, "sub")
+        for cmd in ("simulate", "model"):
+            res = run_cli(cmd, job, "--out", out)
+            self.assertEqual(res.returncode, 3, cmd + ": " + res.stderr)
+            self.assertIn(out + ": cannot be created: Not a directory", res.stderr)
+            self.assertIn(blocker + " is a file, in the way", res.stderr)
+            self.assertNotIn("missing.stl", res.stderr)
+
+    def test_unwritable_out_is_reported_before_loading(self):
+        prefix = unprivileged_prefix(self)
+        os.chmod(self.dir, 0o755)  # nobody may read the job in it
+        job = self.plate_pass_with_missing_stock()
+        out = os.path.join(self.dir, "out")
+        os.mkdir(out)
+        os.chmod(out, 0o555)
+        for cmd in ("simulate", "model"):
+            res = run_cli(cmd, job, "--out", out, prefix=prefix)
+            self.assertEqual(res.returncode, 3, cmd + ": " + res.stderr)
+            self.assertIn(out + ": cannot be written to: Permission denied", res.stderr)
+            self.assertNotIn("missing.stl", res.stderr)
+            self.assertEqual(os.listdir(out), [])  # the probe file is gone too
+
+    def test_a_file_in_the_way_of_trace_or_snapshots_exits_3_and_names_it(self):
+        job = os.path.join(ARGS.source, "examples/plate_pass.json")
+        for sub, flags in (("trace", ["--trace", "0"]), ("snapshots", ["--snapshot-every", "10"])):
+            out = os.path.join(self.dir, "out-" + sub)
+            os.mkdir(out)
+            open(os.path.join(out, sub), "w").close()
+            res = run_cli("simulate", job, "--out", out, *flags)
+            self.assertEqual(res.returncode, 3, res.stderr)
+            self.assertIn(os.path.join(out, sub) + ": cannot be created: ", res.stderr)
+            self.assertIn("(a file is in the way)", res.stderr)
+            self.assertNotIn("internal error", res.stderr)
+
+    def test_out_and_its_subfolders_are_created(self):
+        out = os.path.join(self.dir, "a", "b")
+        res = run_cli("simulate", os.path.join(ARGS.source, "examples/plate_pass.json"), "--out", out,
+                      "--trace", "3", "--snapshot-every", "1000", "-q")
+        self.assertEqual(res.returncode, 0, res.stderr)
+        self.assertTrue(os.path.isdir(os.path.join(out, "snapshots")))
+        self.assertEqual(sorted(os.listdir(os.path.join(out, "trace"))), ["3.csv", "3.png"])
+        self.assertFalse([n for n in os.listdir(out) if n.startswith(".")])  # no probe left
+
+    def test_empty_out_says_so(self):
+        for cmd, job in (("model", "examples/plate.json"), ("simulate", "examples/plate_pass.json")):
+            res = run_cli(cmd, os.path.join(ARGS.source, job), "--out", "")
+            self.assertEqual(res.returncode, 3, res.stderr)
+            self.assertIn("--out: empty path", res.stderr)
+
+
+class JobFileAccess(Workdir):
+    def test_a_directory_as_the_job_file_exits_3(self):
+        for cmd in ("model", "simulate"):
+            res = run_cli(cmd, self.dir, "--out", os.path.join(self.dir, "out"))
+            self.assertEqual(res.returncode, 3, res.stderr)
+            self.assertIn(self.dir + ": is a directory", res.stderr)
+
+    def test_an_unreadable_job_file_exits_3_with_the_reason(self):
+        prefix = unprivileged_prefix(self)
+        os.chmod(self.dir, 0o777)
+        job = self.job(PLATE)
+        os.chmod(job, 0)
+        res = run_cli("model", job, "--out", os.path.join(self.dir, "out"), prefix=prefix)
+        self.assertEqual(res.returncode, 3, res.stderr)
+        self.assertIn(job + ": cannot be read: Permission denied", res.stderr)
+
+    def test_only_a_missing_job_file_is_exit_4(self):
+        missing = os.path.join(self.dir, "nope.json")
+        res = run_cli("simulate", missing, "--out", os.path.join(self.dir, "out"))
+        self.assertEqual(res.returncode, 4, res.stderr)
+        self.assertIn(missing + ": no such file", res.stderr)
+
+
+class StrictJson(Workdir):
+    """Job files are RFC 8259 JSON: protobuf's lenient extensions are refused with a position."""
+
+    def test_every_bundled_example_parses(self):
+        for name in sorted(os.listdir(os.path.join(ARGS.source, "examples"))):
+            if name.endswith(".json"):
+                # Parsed and checked up to the output folder, which is the first thing refused.
+                res = run_cli("model", os.path.join(ARGS.source, "examples", name), "--out", "")
+                self.assertEqual(res.returncode, 3, name + ": " + res.stderr)
+                self.assertIn("--out: empty path", res.stderr, name)
+
+    def test_a_utf8_byte_order_mark_is_accepted(self):
+        job = self.job("\ufeff" + json.dumps(PLATE, indent=1))
+        with open(job, "rb") as f:
+            self.assertEqual(f.read(3), b"\xef\xbb\xbf")
+        res = run_cli("model", job, "--out", os.path.join(self.dir, "out"), "-q")
+        self.assertEqual(res.returncode, 0, res.stderr)
+
+    def test_lenient_json_is_refused_with_line_column_and_reason(self):
+        good = json.dumps(PLATE, indent=1)
+        # (text of the plate job, what replaces it, the first text from there on that is at
+        # fault, the reason)
+        cases = [
+            ('"upperMm": 0.02', '"upperMm": 0.02,', ",", "trailing comma before '}'"),
+            ('1\n     ],\n     "knotsV"', '1,\n     ],\n     "knotsV"', ",",
+             "trailing comma before ']'"),
+            ('"lowerMm": -0.02', "'lowerMm': -0.02", "'", "strings must use double quotes"),
+            ('"spacingMm": 0.25', '"spacingMm": \'0.25\'', "'", "strings must use double quotes"),
+            ('"lowerMm": -0.02', "lowerMm: -0.02", "l", "object keys must be quoted strings"),
+            ('"tolerance": {', '"tolerance": { // the band', "/", "comments are not allowed"),
+            ('"lowerMm": -0.02,', '"lowerMm": -0.02', '"upperMm"',
+             "expected ',' or '}' after an object member, found '\"'"),
+            ('"lowerMm": -0.02', '"lowerMm": -.02', ".", "expected a digit after '-'"),
+        ]
+        for old, new, at, reason in cases:
+            self.assertEqual(good.count(old), 1, old)
+            text = good.replace(old, new)
+            line, col = position(text, text.index(at, text.index(new)))
+            job = self.job(text)
+            res = run_cli("model", job, "--out", os.path.join(self.dir, "out"))
+            self.assertEqual(res.returncode, 3, new + ": " + res.stderr)
+            self.assertIn("%s:%d:%d: is not a valid job: %s" % (job, line, col, reason), res.stderr)
+            self.assertNotIn("internal error", res.stderr)
+
+
+class SimulateExitCode(Workdir):
+    def run_plate_pass(self, band_mm, *flags):
+        with open(os.path.join(ARGS.source, "examples/plate_pass.json")) as f:
+            job = json.load(f)
+        job["tolerance"] = {"lowerMm": -band_mm, "upperMm": band_mm}
+        out = os.path.join(self.dir, "out")
+        res = run_cli("simulate", self.job(job), "--out", out, *flags)
+        result = os.path.join(out, "result.json")
+        self.assertTrue(os.path.exists(result), res.stderr)  # written whatever the exit code
+        with open(result) as f:
+            return res, json.load(f)["verdict"]
+
+    def test_rejected_exits_0_unless_exit_by_verdict_is_given(self):
+        res, verdict = self.run_plate_pass(0.02)
+        self.assertEqual((res.returncode, verdict), (0, "REJECTED"), res.stderr)
+        self.assertIn("verdict    REJECTED", res.stdout)
+        res, verdict = self.run_plate_pass(0.02, "--exit-by-verdict")
+        self.assertEqual((res.returncode, verdict), (7, "REJECTED"), res.stderr)
+        self.assertIn("verdict    REJECTED", res.stdout)
+
+    def test_exit_by_verdict_exits_0_on_pass(self):
+        res, verdict = self.run_plate_pass(0.5, "--exit-by-verdict")
+        self.assertEqual((res.returncode, verdict), (0, "PASS"), res.stderr)
 
 
 if __name__ == "__main__":
