@@ -463,7 +463,10 @@ std::vector<double> PassParameters() {
       for (double xr = 0.5; xr < x - 1e-9; xr += 0.5) u.push_back(xr / kLengthMm);
     }
     if (j == kSegments) {
-      for (double xr = kLengthMm - kRunInMm; xr < x - 1e-9; xr += 0.5) u.push_back(xr / kLengthMm);
+      // From past the last 2 mm point (the run-out's start may be one: no repeated point).
+      for (double xr = kLengthMm - kRunInMm; xr < x - 1e-9; xr += 0.5) {
+        if (xr / kLengthMm > u.back() + 1e-12) u.push_back(xr / kLengthMm);
+      }
     }
     u.push_back(x / kLengthMm);
   }
