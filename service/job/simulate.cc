@@ -118,7 +118,8 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   const size_t paths = program.paths.size();
   std::vector<double> fmin(paths, INFINITY), fmax(paths, 0), fsum(paths, 0);
   std::vector<uint32_t> fcount(paths, 0);
-  uint32_t no_contact = 0, collisions = 0;
+  uint32_t no_contact = 0, collisions = 0, off_grid = 0;
+  const double half_length_mm = -simulation.last_trace().grid.x0_mm;
   // Collected and sorted by contact point at the end: a run of no-contact points is only known
   // when it ends, and repeated points are known before the run.
   std::vector<sim::SimulationWarning> warnings;
@@ -142,10 +143,48 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
                                  std::to_string(n) + " points)");
     run_first = run_last = -1;
   };
+  // The same for runs of points whose contact reaches past the grid's ends (with the most
+  // surfels off the grid in the run).
+  int off_first = -1, off_last = -1, off_most = 0;
+  auto close_off_run = [&] {
+    if (off_first < 0) return;
+    const int n = off_last - off_first + 1;
+    std::string what = "the contact runs past the contact grid's ends (x = +-";
+    what += FormatNumber(RoundUm(half_length_mm));
+    what += " mm) at contact point";
+    what += n == 1 ? " " : "s ";
+    what += std::to_string(off_first);
+    if (n > 1) {
+      what += " to ";
+      what += std::to_string(off_last);
+    }
+    what += " of path '";
+    what += program.path_names[job.path_of[off_first]];
+    what += "' (";
+    if (n > 1) {
+      what += std::to_string(n);
+      what += " points, ";
+    }
+    what += "up to ";
+    what += std::to_string(off_most);
+    what += " surfels in the rubber off the grid): raise cell.process.contactHalfLengthMm";
+    warn(off_first, std::move(what));
+    off_first = off_last = -1;
+    off_most = 0;
+  };
   run.on_point = [&](size_t k, const sim::ContactPointResult& r) {
     const int idx = static_cast<int>(k);
     const int path = job.path_of[k];
     if (run_first >= 0 && (!r.no_contact || job.path_of[run_first] != path)) close_run();
+    // (A point that collides is rejected for that; its material off the grid adds nothing.)
+    const bool off = r.off_grid_surfels > 0 && r.collision_surfels == 0;
+    if (off_first >= 0 && (!off || job.path_of[off_first] != path)) close_off_run();
+    if (off) {
+      ++off_grid;
+      if (off_first < 0) off_first = idx;
+      off_last = idx;
+      off_most = std::max(off_most, r.off_grid_surfels);
+    }
     if (r.no_contact) {
       ++no_contact;
       if (run_first < 0) run_first = idx;
@@ -169,7 +208,8 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
     if (r.collision_surfels > 0 || fixture_hit.points > 0) ++collisions;
     if (r.collision_surfels > 0) {
       warn(idx, "collision: " + std::to_string(r.collision_surfels) +
-                    " surfels inside the wheel body off its face");
+                    " surfels inside the wheel's body (deeper than the rubber, or where the "
+                    "contact cannot reach)");
     }
     out.points_done = k + 1;
     if (hooks.on_point) hooks.on_point(k, r, simulation);
@@ -181,6 +221,7 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   auto t0 = Clock::now();
   sim::RunProgram(simulation, points, run);
   close_run();
+  close_off_run();
   std::stable_sort(warnings.begin(), warnings.end(),
                    [](const sim::SimulationWarning& x, const sim::SimulationWarning& y) {
                      return x.contact_point < y.contact_point;
@@ -220,6 +261,13 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   if (collisions > 0) {
     result.add_reasons(std::to_string(collisions) + " contact points collide with the wheel body");
   }
+  if (off_grid > 0) {
+    result.add_reasons(std::to_string(off_grid) +
+                       " contact points press the wheel past the contact grid's ends (x = +-" +
+                       FormatNumber(RoundUm(half_length_mm)) +
+                       " mm), where the contact is not modelled: raise "
+                       "cell.process.contactHalfLengthMm");
+  }
   if (!out.completed) {
     result.add_reasons("stopped after " + std::to_string(out.points_done) + " of " +
                        std::to_string(points.size()) + " contact points: no verdict");
@@ -232,6 +280,7 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   result.set_contact_points(static_cast<uint32_t>(points.size()));
   result.set_no_contact_points(no_contact);
   result.set_collision_points(collisions);
+  result.set_off_grid_points(off_grid);
   result.set_lower_mm(band.lower_mm);
   result.set_upper_mm(band.upper_mm);
   for (size_t k = 0; k < paths; ++k) {

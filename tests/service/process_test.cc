@@ -432,5 +432,58 @@ TEST(SimulationResult, ListsWarningsInContactPointOrder) {
   }
 }
 
+std::string ReplaceAll(std::string s, const std::string& from, const std::string& to) {
+  EXPECT_NE(s.find(from), std::string::npos) << from;
+  for (size_t at = s.find(from); at != std::string::npos; at = s.find(from, at + to.size())) {
+    s.replace(at, from.size(), to);
+  }
+  return s;
+}
+
+TEST(SimulationResult, RejectsAContactThatRunsPastTheGridNamingTheFieldToRaise) {
+  // The wheel tilted 10 degrees about the belt direction: its edge digs in and the contact runs
+  // past the default grid's ends (+-7.0711 mm = sqrt(2 R 0.5 mm)). Nothing collides, but the
+  // contact is not modelled there: REJECTED, one warning for the run, and the field to raise. A
+  // grid of +-12 mm holds it: PASS within a wide band.
+  const std::string tilted =
+      ReplaceAll(TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"tilted", {20, 30}}}),
+                 R"("orientation": {"w": 1, "x": 0, "y": 0, "z": 0})",
+                 R"("orientation": {"w": 0.9961946981, "x": 0.0871557427, "y": 0, "z": 0})");
+  const v1::SimulationResult short_grid = SimulateJob(tilted).result;
+  EXPECT_EQ(short_grid.verdict(), v1::REJECTED);
+  EXPECT_EQ(short_grid.collision_points(), 0u);
+  EXPECT_EQ(short_grid.off_grid_points(), short_grid.contact_points());
+  ASSERT_EQ(short_grid.reasons_size(), 1);
+  EXPECT_NE(short_grid.reasons(0).find("past the contact grid's ends (x = +-7.0711 mm)"),
+            std::string::npos)
+      << short_grid.reasons(0);
+  EXPECT_NE(short_grid.reasons(0).find("cell.process.contactHalfLengthMm"), std::string::npos);
+  const auto runs = WarningsWith(short_grid, "runs past the contact grid");
+  ASSERT_EQ(runs.size(), 1u);
+  EXPECT_EQ(runs[0].first, 0);
+
+  const v1::SimulationResult long_grid =
+      SimulateJob(Replace(tilted, R"("process": {)", R"("process": { "contactHalfLengthMm": 12,)"))
+          .result;
+  EXPECT_EQ(long_grid.off_grid_points(), 0u);
+  EXPECT_EQ(long_grid.collision_points(), 0u);
+  EXPECT_EQ(long_grid.verdict(), v1::PASS) << long_grid.reasons_size();
+}
+
+TEST(SimulationResult, RejectsAWheelDrivenThroughThePart) {
+  // Force-controlled points 30.1 mm below the stock: the plate runs through the wheel's hub
+  // (rubber 20 mm). Nothing is under the face to press on, but every point collides.
+  const std::string job =
+      ReplaceAll(TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"through", {20, 30}}}),
+                 R"("z": 0.2},)", R"("z": -29.9},)");
+  const v1::SimulationResult r = SimulateJob(job).result;
+  EXPECT_EQ(r.verdict(), v1::REJECTED);
+  EXPECT_EQ(r.collision_points(), r.contact_points());
+  EXPECT_EQ(r.no_contact_points(), r.contact_points());
+  EXPECT_EQ(r.off_grid_points(), 0u);  // it collides: that is the reason, not the grid
+  ASSERT_EQ(r.reasons_size(), 1);
+  EXPECT_EQ(r.reasons(0), "41 contact points collide with the wheel body");
+}
+
 }  // namespace
 }  // namespace surfgrind::service
