@@ -124,6 +124,25 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   // when it ends, and repeated points are known before the run.
   std::vector<sim::SimulationWarning> warnings;
   RepeatedPointWarnings(job, warnings);
+  // Surfels much sparser than the contact grid's cells sample the removal too coarsely: on the
+  // plate pass, spacings of 1-2 mm (against cells of 0.22 x 0.39 mm) removed 11-17 % too little
+  // volume, 0.5 mm 0.6 %. Not an error (a coarse first look is legitimate), but said.
+  {
+    const sim::ContactGrid& g = simulation.grid();
+    const double fine_mm = 2 * std::max(g.dx_mm, g.dy_mm);
+    if (simulation.spacing_mm() > fine_mm) {
+      std::string what = "the surfels (about ";
+      what += FormatNumber(RoundUm(simulation.spacing_mm()));
+      what += " mm apart) are coarse against the contact grid's cells (";
+      what += FormatNumber(RoundUm(g.dx_mm));
+      what += " x ";
+      what += FormatNumber(RoundUm(g.dy_mm));
+      what += " mm): the removal may be off by 10 % or more; sample at ";
+      what += FormatNumber(RoundUm(fine_mm));
+      what += " mm or finer (workpiece.sampling.spacingMm)";
+      warnings.push_back({-1, std::move(what)});
+    }
+  }
   sim::RunOptions run;
   run.band = band;
   run.progress_every = hooks.progress_every;

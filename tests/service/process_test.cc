@@ -485,5 +485,20 @@ TEST(SimulationResult, RejectsAWheelDrivenThroughThePart) {
   EXPECT_EQ(r.reasons(0), "41 contact points collide with the wheel body");
 }
 
+TEST(SimulationResult, WarnsOnceWhenTheSurfelsAreCoarseAgainstTheContactGrid) {
+  // The default grid's cells are 2 sqrt(2 R 0.5 mm) / 64 = 0.221 mm by 25 / 64 = 0.391 mm: the
+  // two-patch job's 1 mm spacing is coarser than twice 0.391 mm, 0.5 mm is not.
+  const std::string job = TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"pass", {20, 30}}});
+  const v1::SimulationResult coarse = SimulateJob(job).result;
+  const auto said = WarningsWith(coarse, "coarse against the contact grid");
+  ASSERT_EQ(said.size(), 1u);
+  EXPECT_EQ(said[0].first, -1);
+  EXPECT_NE(said[0].second.find("sample at 0.7813 mm or finer"), std::string::npos)
+      << said[0].second;
+  const v1::SimulationResult fine =
+      SimulateJob(Replace(job, R"("spacingMm": 1)", R"("spacingMm": 0.5)")).result;
+  EXPECT_TRUE(WarningsWith(fine, "coarse").empty());
+}
+
 }  // namespace
 }  // namespace surfgrind::service

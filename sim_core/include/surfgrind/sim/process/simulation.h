@@ -124,6 +124,8 @@ class ProcessSimulation {
   double grinding_time_s() const { return time_s_; }
   double belt_factor() const;  // k_t now
   const SurfelIndex& index() const { return index_; }
+  double spacing_mm() const { return spacing_mm_; }  // the typical surfel spacing (estimated)
+  const ContactGrid& grid() const { return grid_; }
   // For each surfel, the first and last contact point that lowered it (-1: never).
   const std::vector<int32_t>& first_touch() const { return first_touch_; }
   const std::vector<int32_t>& last_touch() const { return last_touch_; }
