@@ -726,27 +726,22 @@ int RunJobs(const Client& client, const ClientOptions& o, const CLI::App& jobs) 
 
 // A cell from a job file (its `cell`) or from a file holding only a Cell in proto JSON.
 v1::Cell CellFromFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::error_code ec;
-  if (!in || fs::is_directory(path, ec)) {
-    throw Error(ErrorCode::kNotFound, path, "cannot be read (no such file?)");
-  }
-  std::ostringstream text;
-  text << in.rdbuf();
+  std::string text = service::ReadJobText(path);
+  if (text.rfind("\xEF\xBB\xBF", 0) == 0) text.erase(0, 3);  // a UTF-8 byte order mark
   google::protobuf::Struct top;
-  if (!google::protobuf::util::JsonStringToMessage(text.str(), &top).ok()) {
-    ThrowInvalid(path, "is not a JSON object (a job, or a cell)");
+  if (!google::protobuf::util::JsonStringToMessage(text, &top).ok()) {
+    // Not JSON at all, or not strict JSON: the strict check says where.
+    return service::ParseCellJson(text, path);
   }
   const auto& f = top.fields();
   const bool is_job = f.contains("cell") || f.contains("program") || f.contains("workpiece") ||
                       f.contains("tolerance");
   if (is_job) {
-    const service::JobFile job = service::LoadJobFile(path);
-    if (!job.job.has_cell()) ThrowInvalid("cell", "is missing from the job " + path);
-    return job.job.cell();
+    const v1::Job job = service::ParseJobJson(text, path);
+    if (!job.has_cell()) ThrowInvalid("cell", "is missing from the job " + path);
+    return job.cell();
   }
-  // A bare cell is parsed as a job's `cell`, so its errors carry the same field paths.
-  return service::ParseJobJson("{\"cell\": " + text.str() + "\n}", path).cell();
+  return service::ParseCellJson(text, path);
 }
 
 int RunCells(const Client& client, const ClientOptions& o, const CLI::App& cells) {

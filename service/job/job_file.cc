@@ -290,16 +290,36 @@ class StrictJsonCheck {
 
 }  // namespace
 
-v1::Job ParseJobJson(std::string_view json, const std::string& source) {
-  // A UTF-8 byte order mark, as some Windows editors write, is not part of the JSON text.
+namespace {
+
+// A UTF-8 byte order mark, as some Windows editors write, is not part of the JSON text.
+std::string_view WithoutBom(std::string_view json) {
   constexpr std::string_view kBom = "\xEF\xBB\xBF";
   if (json.substr(0, kBom.size()) == kBom) json.remove_prefix(kBom.size());
+  return json;
+}
+
+void CheckStrict(std::string_view json, const std::string& source, const std::string& what) {
   StrictJsonCheck check(json);
   try {
     check.Run();
   } catch (const StrictJsonCheck::Failure& f) {
-    ThrowInvalid(source + ":" + check.Position(f.at), "is not a valid job: " + f.what);
+    ThrowInvalid(source + ":" + check.Position(f.at), "is not a valid " + what + ": " + f.what);
   }
+}
+
+}  // namespace
+
+v1::Cell ParseCellJson(std::string_view json, const std::string& source) {
+  json = WithoutBom(json);
+  CheckStrict(json, source, "cell");  // on the text as written: its lines and columns
+  // Parsed as a job's `cell`, so its errors carry the same field paths.
+  return ParseJobJson("{\"cell\": " + std::string(json) + "\n}", source).cell();
+}
+
+v1::Job ParseJobJson(std::string_view json, const std::string& source) {
+  json = WithoutBom(json);
+  CheckStrict(json, source, "job");
   v1::Job job;
   google::protobuf::util::JsonParseOptions options;
   options.ignore_unknown_fields = false;  // a misspelt field is an error, never ignored
@@ -313,6 +333,16 @@ v1::Job ParseJobJson(std::string_view json, const std::string& source) {
 }
 
 JobFile LoadJobFile(const std::filesystem::path& path) {
+  JobFile f;
+  const std::string text = ReadJobText(path);
+  f.path = path;
+  std::error_code ec;
+  f.base_dir = std::filesystem::absolute(path, ec).parent_path();
+  f.job = ParseJobJson(text, path.string());
+  return f;
+}
+
+std::string ReadJobText(const std::filesystem::path& path) {
   // Only a file that does not exist is NOT_FOUND; one that exists but cannot be read (a folder,
   // no permission) is INVALID_ARGUMENT with the system's reason.
   const std::string name = path.string();
@@ -347,12 +377,7 @@ JobFile LoadJobFile(const std::filesystem::path& path) {
   }
   ::close(fd);
   if (err != 0) fail(err);
-  JobFile f;
-  f.path = path;
-  std::error_code ec;
-  f.base_dir = std::filesystem::absolute(path, ec).parent_path();
-  f.job = ParseJobJson(text, name);
-  return f;
+  return text;
 }
 
 }  // namespace surfgrind::service

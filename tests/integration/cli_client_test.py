@@ -528,6 +528,25 @@ class CellsAndWorkpieces(unittest.TestCase):
         missing = run_cli("cells", "get", "no-such-cell")
         self.assertEqual(missing.returncode, EXIT["not_found"], missing.stderr)
 
+    def test_a_cell_file_that_cannot_be_read_or_is_loose_json_is_named(self):
+        # A folder is not a missing file: exit 3 with the reason, as for job files.
+        folder = tempfile.mkdtemp()
+        res = run_cli("cells", "put", "c", folder)
+        self.assertEqual(res.returncode, EXIT["invalid"], res.stderr)
+        self.assertIn("is a directory", res.stderr)
+        missing = run_cli("cells", "put", "c", os.path.join(folder, "none.json"))
+        self.assertEqual(missing.returncode, EXIT["not_found"], missing.stderr)
+        self.assertIn("no such file", missing.stderr)
+        # A bare cell with a trailing comma on its first line: the position is in the file's own
+        # lines and columns (the comma is column 28 of line 1).
+        loose = os.path.join(folder, "loose.json")
+        with open(loose, "w") as f:
+            f.write('{ "belt": {"speedMPerS": 20,}, "wheel": {"radiusMm": 50} }\n')
+        res = run_cli("cells", "put", "c", loose)
+        self.assertEqual(res.returncode, EXIT["invalid"], res.stderr)
+        self.assertIn(loose + ":1:28:", res.stderr)
+        self.assertIn("trailing comma", res.stderr)
+
     def test_plc_programs_are_stored_listed_shown_and_deleted(self):
         put = run_cli("plc", "put", "41", example("plate_pass.json"), "--json")
         self.assertEqual(put.returncode, 0, put.stderr)

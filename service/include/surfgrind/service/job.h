@@ -34,6 +34,12 @@ struct JobFile {
 // Reads and parses a job file: NOT_FOUND if it does not exist; INVALID_ARGUMENT if it is a
 // directory or cannot be read (with the system's reason), and as above.
 JobFile LoadJobFile(const std::filesystem::path& path);
+// The text of a job (or cell) file. A missing file is NOT_FOUND ("no such file"); a folder or an
+// unreadable file is INVALID_ARGUMENT with the reason.
+std::string ReadJobText(const std::filesystem::path& path);
+// A file holding only a Cell in proto JSON: checked as strictly as a job, positions in its own
+// lines and columns, field paths as in a job (`cell.wheel.radiusMm`).
+v1::Cell ParseCellJson(std::string_view json, const std::string& source);
 
 // A workpiece's inputs in sim_core's types. Owns what sim_core only borrows.
 struct WorkpieceInputs {
