@@ -368,7 +368,9 @@ JobManager::Resolved JobManager::Resolve(const v1::SubmitProgramRequest& request
     default:
       ThrowInvalid("cellName", "a cell is required: cellName of a stored cell, or cell inline");
   }
-  service::CellFromProto(job.cell(), {}, "cell");
+  const service::CellInputs cell = service::CellFromProto(job.cell(), {}, "cell");
+  // The program against this cell's wheel now, as a job would check it, not in a failed job.
+  service::CheckInfeed(program, cell.wheel);
 
   std::string workpiece_id;
   switch (request.workpiece_source_case()) {

@@ -336,6 +336,13 @@ TEST_F(DaemonTest, BadRequestsGetTheirCodeAndFieldPath) {
        grpc::StatusCode::INVALID_ARGUMENT, "tolerance"},
       {"bad wheel", [](auto& r) { r.mutable_cell()->mutable_wheel()->set_radius_mm(-5); },
        grpc::StatusCode::INVALID_ARGUMENT, "cell.wheel.radiusMm"},
+      {"infeed past the rubber",  // 25 mm into 20 mm of rubber: the hub; refused at submission
+       [](auto& r) {
+         auto* p = r.mutable_program()->mutable_paths(0)->mutable_points(0);
+         p->set_infeed_mm(25);
+         r.mutable_cell()->mutable_wheel()->set_rubber_thickness_mm(20);
+       },
+       grpc::StatusCode::INVALID_ARGUMENT, "program.paths[0].points[0].infeedMm"},
       {"unknown workpiece", [](auto& r) { r.set_workpiece_id("feedbeef"); },
        grpc::StatusCode::NOT_FOUND, "workpieceId"},
       {"unknown cell", [](auto& r) { r.set_cell_name("nope"); }, grpc::StatusCode::NOT_FOUND,
