@@ -535,9 +535,12 @@ void GatherPoints(const float* xs, const float* ys, const float* zs, size_t stri
   // Bin the local surfels by grid cell (counting sort).
   cell_start_.assign(cells + 1, 0);
   auto cell_of = [&](const Eigen::Vector3f& q, int& ix, int& iy) {
-    ix = static_cast<int>(std::floor((q.x() - grid_.x0_mm) / grid_.dx_mm));
-    iy = static_cast<int>(std::floor((q.y() - grid_.y0_mm) / grid_.dy_mm));
-    return ix >= 0 && iy >= 0 && ix < nx && iy < ny;
+    const double fx = std::floor((q.x() - grid_.x0_mm) / grid_.dx_mm);
+    const double fy = std::floor((q.y() - grid_.y0_mm) / grid_.dy_mm);
+    if (!(fx >= 0 && fy >= 0 && fx < nx && fy < ny)) return false;  // also NaN, far off
+    ix = static_cast<int>(fx);
+    iy = static_cast<int>(fy);
+    return true;
   };
   for (uint32_t k = 0; k < n; ++k) {
     int ix, iy;
