@@ -801,8 +801,57 @@ TEST(StepImport, RejectsEmptyFileAsInvalidArgument) {
   std::ofstream{path};
   ASSERT_EQ(fs::file_size(path), 0u);
   ExpectThrowsError([&] { LoadStepPatches(path); }, ErrorCode::kInvalidArgument, path.string(),
-                    "could not read it as STEP (IFSelect_Ret");
+                    "is empty (0 bytes)");
   fs::remove(path);
+}
+
+TEST(StepImport, SaysAFileWithoutTheStepHeaderIsNoStepFile) {
+  const fs::path path = TempPath("binary");
+  std::ofstream(path, std::ios::binary) << std::string("\x89PNG\r\n\x1a\n\0\0\0\rIHDR", 16);
+  ExpectThrowsError([&] { LoadStepPatches(path); }, ErrorCode::kInvalidArgument, path.string(),
+                    "is not a STEP file: it does not start with the ISO-10303-21 header");
+  fs::remove(path);
+}
+
+// A box written as STEP, its text.
+std::string BoxStepText() {
+  const fs::path path = TempPath("box_text");
+  WriteStep(BRepPrimAPI_MakeBox(10, 20, 30).Shape(), path);
+  std::ifstream in(path);
+  std::stringstream text;
+  text << in.rdbuf();
+  fs::remove(path);
+  return text.str();
+}
+
+TEST(StepImport, RefusesADamagedFileSayingWhyAndKeepsOpenCascadesTextOffStdout) {
+  // One ADVANCED_FACE entity deleted: the shell refers to it, OpenCASCADE reports the unresolved
+  // reference and would read a box of five faces. A damaged file is refused, with OpenCASCADE's
+  // words in the reason, and none of its text reaches stdout (a CLI's --json output).
+  std::string text = BoxStepText();
+  const size_t face = text.find("ADVANCED_FACE");
+  ASSERT_NE(face, std::string::npos);
+  const size_t begin = text.rfind('\n', face) + 1, end = text.find(";\n", face) + 2;
+  text.erase(begin, end - begin);
+  const fs::path damaged = TempPath("damaged");
+  std::ofstream(damaged) << text;
+  testing::internal::CaptureStdout();
+  ExpectThrowsError([&] { LoadStepPatches(damaged); }, ErrorCode::kInvalidArgument,
+                    damaged.string(), "is damaged: OpenCASCADE read it with 1 failure");
+  ExpectThrowsError([&] { LoadStepPatches(damaged); }, ErrorCode::kInvalidArgument,
+                    damaged.string(), "Unresolved Reference");
+  // Truncated in the middle of its data: a parse error, with its line.
+  const fs::path truncated = TempPath("truncated");
+  const std::string whole = BoxStepText();
+  std::ofstream(truncated) << whole.substr(0, whole.size() / 2) << "\n#9999=FOO(\n";
+  ExpectThrowsError([&] { LoadStepPatches(truncated); }, ErrorCode::kInvalidArgument,
+                    truncated.string(), "OpenCASCADE says:");
+  EXPECT_EQ(testing::internal::GetCapturedStdout(), "");
+  // The whole box still reads, six faces.
+  const fs::path good = TempPath("good");
+  std::ofstream(good) << whole;
+  EXPECT_EQ(LoadStepPatches(good).size(), 6u);
+  for (const auto& p : {damaged, truncated, good}) fs::remove(p);
 }
 
 TEST(StepImport, RejectsDirectoryAsInvalidArgument) {

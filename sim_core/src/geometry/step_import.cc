@@ -11,6 +11,9 @@
 #include <GeomAbs_SurfaceType.hxx>
 #include <Geom_Surface.hxx>
 #include <IFSelect_ReturnStatus.hxx>
+#include <Message.hxx>
+#include <Message_Messenger.hxx>
+#include <Message_Printer.hxx>
 #include <Precision.hxx>
 #include <STEPControl_Reader.hxx>
 #include <Standard_Failure.hxx>
@@ -33,6 +36,7 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <fstream>
 #include <memory>
 #include <mutex>
 #include <span>
@@ -381,6 +385,59 @@ std::mutex& ReaderMutex() {
   return mutex;
 }
 
+// OpenCASCADE reports what it finds wrong in a file through its default messenger, which
+// prints to stdout (in colour): that text would land in a CLI's --json output and in the
+// daemon's log unparsed. While a file is read the messenger's printers are replaced by this one,
+// which keeps the failures (and alarms) to put into our own errors; then they are restored.
+class CollectingPrinter : public Message_Printer {
+ public:
+  mutable std::vector<std::string> fails, alarms;
+
+ protected:
+  void send(const TCollection_AsciiString& text, const Message_Gravity gravity) const override {
+    std::string line(text.ToCString());
+    while (!line.empty() && std::isspace(static_cast<unsigned char>(line.back()))) line.pop_back();
+    if (line.empty()) return;
+    // The STEP reader sends its errors as information, marked "*** ERR" in the text.
+    const bool fail = gravity == Message_Fail || line.find("* ERR ") != std::string::npos;
+    if (fail && fails.size() < 16) fails.push_back(line);
+    if (!fail && gravity == Message_Alarm && alarms.size() < 16) alarms.push_back(line);
+  }
+};
+
+class MessagesCollected {
+ public:
+  MessagesCollected() : printer_(new CollectingPrinter) {
+    const Handle(Message_Messenger)& m = Message::DefaultMessenger();
+    saved_ = m->Printers();
+    m->ChangePrinters().Clear();
+    m->AddPrinter(printer_);
+  }
+  ~MessagesCollected() {
+    const Handle(Message_Messenger)& m = Message::DefaultMessenger();
+    m->ChangePrinters().Clear();
+    for (Message_SequenceOfPrinters::Iterator it(saved_); it.More(); it.Next()) {
+      m->AddPrinter(it.Value());
+    }
+  }
+  MessagesCollected(const MessagesCollected&) = delete;
+  MessagesCollected& operator=(const MessagesCollected&) = delete;
+  const CollectingPrinter& printer() const { return *printer_; }
+
+ private:
+  Handle(CollectingPrinter) printer_;
+  Message_SequenceOfPrinters saved_;
+};
+
+// "; OpenCASCADE says: <first failure>" (and how many more), or "".
+std::string WhatOcctSaid(const CollectingPrinter& p) {
+  const std::vector<std::string>& said = p.fails.empty() ? p.alarms : p.fails;
+  if (said.empty()) return "";
+  std::string out = "; OpenCASCADE says: " + said.front();
+  if (said.size() > 1) out += " (and " + std::to_string(said.size() - 1) + " more)";
+  return out;
+}
+
 }  // namespace
 
 std::vector<std::unique_ptr<SurfacePatch>> LoadStepPatches(const std::filesystem::path& path) {
@@ -395,14 +452,39 @@ std::vector<std::unique_ptr<SurfacePatch>> LoadStepPatches(const std::filesystem
     ThrowInvalid(where, "is a directory, expected a STEP file");
   }
 
+  // What a STEP file must start with (ISO 10303-21), checked before OpenCASCADE, whose own
+  // verdict on a wrong file is one status code.
+  {
+    std::ifstream in(path, std::ios::binary);
+    if (!in) ThrowInvalid(where, "cannot be read");
+    std::string head(4096, '\0');
+    in.read(head.data(), static_cast<std::streamsize>(head.size()));
+    head.resize(static_cast<size_t>(in.gcount()));
+    if (head.empty()) ThrowInvalid(where, "is empty (0 bytes), expected a STEP file");
+    if (head.find("ISO-10303-21") == std::string::npos) {
+      ThrowInvalid(where, "is not a STEP file: it does not start with the ISO-10303-21 header");
+    }
+  }
+
   std::lock_guard<std::mutex> lock(ReaderMutex());
+  const MessagesCollected messages;
   TopoDS_Shape shape;
   try {
     STEPControl_Reader reader;
     const IFSelect_ReturnStatus read = reader.ReadFile(where.c_str());
     if (read != IFSelect_RetDone) {
       ThrowInvalid(where, std::string("OpenCASCADE could not read it as STEP (") +
-                              ReturnStatusName(read) + ")");
+                              ReturnStatusName(read) + ")" + WhatOcctSaid(messages.printer()));
+    }
+    // Read, but with failures (an unresolved reference, a malformed entity): entities were
+    // dropped, so faces may be missing. A damaged file must not silently become a smaller part.
+    if (!messages.printer().fails.empty()) {
+      const size_t n = messages.printer().fails.size();
+      ThrowInvalid(where, "is damaged: OpenCASCADE read it with " + std::to_string(n) +
+                              (n >= 16  ? " or more failures"
+                               : n == 1 ? " failure"
+                                        : " failures") +
+                              ", so parts of it may be missing" + WhatOcctSaid(messages.printer()));
     }
     // Lengths in mm. OCCT converts the file's units to the reader's system length unit, which
     // ReadFile takes from the process-wide xstep.cascade.unit (default "MM"); setting it on this
