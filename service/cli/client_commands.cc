@@ -154,6 +154,9 @@ FileToSend Inspect(const fs::path& path, const std::string& field) {
     f.size_bytes += n;
   }
   if (in.bad()) throw Error(ErrorCode::kNotFound, field, "cannot read '" + path.string() + "'");
+  if (f.size_bytes == 0) {
+    ThrowInvalid(field, "'" + path.string() + "' is empty (0 bytes): nothing to upload");
+  }
   f.sha256 = sha.HexDigest();
   return f;
 }

@@ -17,6 +17,7 @@
 #include "surfgrind/service/report.h"
 #include "surfgrind/service/simulate.h"
 #include "surfgrind/sim/error.h"
+#include "surfgrind/sim/geometry/step_import.h"
 #include "surfgrind/sim/io/error_map.h"
 #include "surfgrind/sim/io/ply_writer.h"
 #include "surfgrind/store/sha256.h"
@@ -239,6 +240,29 @@ JobManager::CreatedWorkpiece JobManager::CreateWorkpiece(const v1::WorkpieceHead
   AppendPart(content, mesh);
   const std::string id = store::Sha256Hex(content);
   if (store_.GetWorkpiece(id)) return {id, true};
+
+  // A STEP upload is read now, as a job would read it, so a damaged or wrong file is refused
+  // here, naming it, rather than stored and failing every job that uses it.
+  if (!step.empty()) {
+    const std::string name = header.name().empty() ? "the STEP upload" : "'" + header.name() + "'";
+    const std::filesystem::path scratch =
+        std::filesystem::temp_directory_path() /
+        ("surfgrind-upload-" + id.substr(0, 16) + "-" + std::to_string(NowUnixMs()) + ".step");
+    {
+      std::ofstream out(scratch, std::ios::binary);
+      out.write(step.data(), static_cast<std::streamsize>(step.size()));
+      if (!out) ThrowInvalid("stepChunk", "could not be staged for checking");
+    }
+    try {
+      sim::LoadStepPatches(scratch);
+    } catch (const Error& e) {
+      std::error_code ec;
+      std::filesystem::remove(scratch, ec);
+      throw Error(ErrorCode::kInvalidArgument, "stepChunk", name + ": " + e.reason());
+    }
+    std::error_code ec;
+    std::filesystem::remove(scratch, ec);
+  }
 
   // Write the files first, then the record: a record never names missing files.
   const std::string folder = WorkpieceFolder(id);

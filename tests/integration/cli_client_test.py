@@ -585,6 +585,26 @@ class CellsAndWorkpieces(unittest.TestCase):
             self.assertIn("cell.fixtures[0].meshFile", res.stderr)
             self.assertIn("fixtures cannot be uploaded yet", res.stderr)
 
+    def test_a_bad_step_upload_is_refused_naming_the_file_and_nothing_is_stored(self):
+        # The faucet's STEP cut in half, and an empty one: refused at upload (exit 3), with the
+        # user's file name and OpenCASCADE's reason, not stored, so no job can fail on it later.
+        with open(example("faucet.step"), "rb") as f:
+            whole = f.read()
+        before = json.loads(run_cli("workpieces", "list", "--json").stdout).get("workpieces", [])
+        for name, content, reason in (("half.step", whole[: len(whole) // 2], "OpenCASCADE"),
+                                      ("empty.step", b"", "is empty (0 bytes)")):
+            with open(os.path.join(WORK.name, name), "wb") as f:
+                f.write(content)
+            job = load_example("plate_pass.json")
+            job["workpiece"]["design"] = {"stepFile": name}
+            path = write_job(job, name + ".json")
+            res = run_cli("workpieces", "upload", path)
+            self.assertEqual(res.returncode, EXIT["invalid"], res.stderr)
+            self.assertIn(name, res.stderr)
+            self.assertIn(reason, res.stderr)
+        after = json.loads(run_cli("workpieces", "list", "--json").stdout).get("workpieces", [])
+        self.assertEqual(len(after), len(before))
+
     def test_a_stock_mesh_is_uploaded_once_and_the_job_runs_on_it(self):
         # The stock: a flat plate 0.2 mm above the design, larger than it, as a binary STL.
         stl = os.path.join(WORK.name, "stock.STL")
