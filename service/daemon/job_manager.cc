@@ -153,6 +153,17 @@ void JobManager::Start() {
     live->snapshot = SnapshotOf(r);
     live->snapshot.set_state(v1::QUEUED);
     live->snapshot.set_phase(v1::WAITING);
+    if (r.state == store::JobState::kRunning && r.attempts >= options_.max_attempts) {
+      const std::string why = "the daemon stopped during each of its " +
+                              std::to_string(r.attempts) +
+                              " attempts (a crash on this job?); not run again";
+      store_.FinishJob(r.id, store::JobState::kFailed, v1::VERDICT_UNSPECIFIED, "", "ABORTED", why);
+      if (observer_.on_state) {
+        observer_.on_state(store::JobState::kRunning, store::JobState::kFailed);
+      }
+      spdlog::error("job {}: {}", r.id, why);
+      continue;
+    }
     if (r.state == store::JobState::kRunning) {
       store_.RequeueJob(r.id);
       if (observer_.on_state)

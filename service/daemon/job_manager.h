@@ -30,6 +30,9 @@ struct JobManagerOptions {
   int model_cache_size = 4;     // surfel models kept in memory (LRU)
   int finished_cache_size = 8;  // final states kept for the error queries (LRU)
   int max_program_points = 1'000'000;
+  // A job found running at start (the daemon died during it) after this many attempts is not
+  // run again but FAILED: a job that crashes the daemon must not do so forever.
+  int max_attempts = 5;
 };
 
 // What the workers report, for the metrics (all optional).

@@ -700,6 +700,37 @@ TEST_F(DaemonTest, GracefulShutdownWithOpenStreams) {
   }
 }
 
+TEST_F(DaemonTest, AJobTheDaemonDiedDuringFiveTimesIsFailedNotRunAgain) {
+  // A job that crashes the daemon would be re-queued at every restart, forever. Two jobs left
+  // "running" in the store as a kill -9 leaves them: one after its fifth attempt, which the
+  // restarted daemon fails with the reason, and one after its first, which runs again.
+  StartDaemon({}, 1);
+  const auto poison = Submit(RequestOf(SmallJob()));
+  const auto unlucky = Submit(RequestOf(SmallJob(20, 40)));
+  daemon_->Shutdown();
+  daemon_.reset();
+  auto store = store::Store::Open(dir_);
+  for (const auto& [id, runs] : {std::pair{poison.job_id(), 5}, {unlucky.job_id(), 1}}) {
+    const auto before = store->GetJob(id);
+    ASSERT_TRUE(before);
+    if (before->state != store::JobState::kQueued) continue;  // it finished before the stop
+    for (int k = before->attempts; k < runs; ++k) store->SetJobRunning(id);
+  }
+  const auto poisoned = store->GetJob(poison.job_id());
+  store.reset();
+  if (poisoned->state != store::JobState::kRunning) GTEST_SKIP() << "the job finished first";
+  StartDaemon({}, 1);
+  const auto snaps = Watch(poison.job_id());
+  ASSERT_FALSE(snaps.empty());
+  EXPECT_EQ(snaps.back().state(), v1::FAILED);
+  const auto rec = daemon_->store().GetJob(poison.job_id());
+  ASSERT_TRUE(rec);
+  EXPECT_EQ(rec->error_code, "ABORTED");
+  EXPECT_NE(rec->error_message.find("during each of its 5 attempts"), std::string::npos)
+      << rec->error_message;
+  EXPECT_EQ(Watch(unlucky.job_id()).back().state(), v1::SUCCEEDED);
+}
+
 TEST_F(DaemonTest, HealthCheckIsServing) {
   StartDaemon();
   // The standard health service answers for the server (service ""): SERVING (1).
