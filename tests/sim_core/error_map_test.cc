@@ -385,6 +385,25 @@ TEST_F(ErrorMap, SeesAPlateWhoseNormalsFaceDownFromBelow) {
   EXPECT_LT(turn(bottom), 0) << "seen from below, the plate's top view appears mirrored";
 }
 
+TEST_F(ErrorMap, LooksAtTheGroundFaceOfAClosedPart) {
+  // A closed slab: its top (z = 5, normals up) ground into gouge, its bottom (z = -5, normals
+  // down, a little larger, so more normals face down) untouched undercut. The map must show
+  // what was ground, so it views from +z: the centre is gouge. Ungrounded, the same part would
+  // be seen from below (most normals face down).
+  Part part;
+  for (float x = 0; x <= 40; x += kSpacing) {
+    for (float y = 0; y <= 20; y += kSpacing) {
+      part.Add({x, y, 5}, {0, 0, 1}, kUndercutD);
+      part.state.d_mm.back() = kGougeD;  // ground from the stock
+    }
+  }
+  for (float x = -1; x <= 41; x += kSpacing) {
+    for (float y = -1; y <= 21; y += kSpacing) part.Add({x, y, -5}, {0, 0, -1}, kUndercutD);
+  }
+  const Image image = Render(part);
+  ExpectColourAt(image, PartBox(image), 20, 10, ErrorColor(PlateScale(), kGougeD));
+}
+
 TEST_F(ErrorMap, HidesFartherSurfelsBehindNearerOnes) {
   // A gouge patch 5 mm under the plate, stored after it (so painter's order would show it).
   Part below = MakePlate();

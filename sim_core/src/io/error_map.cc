@@ -353,10 +353,14 @@ struct View {
   Eigen::Vector3f w;     // toward the viewer: depth = p . w, larger is nearer
 };
 
-// The smallest principal axis of the displaced points is the view axis, oriented toward the side
-// that most design normals face; image x is the largest axis (its largest component made
-// positive, so a plate along X reads left to right), image y = w x x keeps the view unmirrored.
-View ChooseView(const WorkpieceModel& model, const Stats& s) {
+// The view looks at what was ground: if any surfel's displacement fell below its stock (d < d0),
+// the view axis is the principal axis, from the side, that the ground surfels' design normals
+// (area-weighted) face most, so a closed solid ground on one face is seen from that face, not
+// from an untouched one. Otherwise the smallest principal axis of the displaced points, oriented
+// toward the side that most design normals face. Image x is the largest remaining axis (its
+// largest component made positive, so a plate along X reads left to right), and image
+// y = w x x keeps the view unmirrored.
+View ChooseView(const WorkpieceModel& model, const SurfelState& state, const Stats& s) {
   View view{Eigen::Vector3f::UnitX(), Eigen::Vector3f::UnitY(), Eigen::Vector3f::UnitZ()};
   if (s.points == 0) return view;
   const double n = static_cast<double>(s.points);
@@ -365,11 +369,44 @@ View ChooseView(const WorkpieceModel& model, const Stats& s) {
   const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> solver(cov);
   if (solver.info() != Eigen::Success || !solver.eigenvectors().allFinite()) return view;
   const Eigen::Matrix3d axes = solver.eigenvectors();  // columns, ascending eigenvalues
-  Eigen::Vector3d x = axes.col(2);
-  Eigen::Vector3d w = axes.col(0);
+  const bool has_area = model.area_mm2.size() == model.size();
+  const Eigen::Vector3d ground = tbb::parallel_deterministic_reduce(
+      tbb::blocked_range<size_t>(0, std::min(model.size(), state.d_mm.size()), kChunk),
+      Eigen::Vector3d(Eigen::Vector3d::Zero()),
+      [&](const tbb::blocked_range<size_t>& range, Eigen::Vector3d sum) {
+        for (size_t i = range.begin(); i != range.end(); ++i) {
+          const float d = state.d_mm[i], d0 = model.d0_mm.size() > i ? model.d0_mm[i] : NAN;
+          if (!(d < d0 - 1e-6f)) continue;  // not ground (or no stock)
+          const float a = has_area && model.area_mm2[i] > 0 ? model.area_mm2[i] : 1e-3f;
+          sum += static_cast<double>(a) * model.n_W[i].cast<double>();
+        }
+        return sum;
+      },
+      std::plus<Eigen::Vector3d>());
+  int view_axis = 0;
+  double view_sign = 0;  // 0: not chosen by what was ground
+  if (ground.norm() > 0) {
+    double best = -1;
+    for (int k = 0; k < 3; ++k) {
+      const double along = axes.col(k).dot(ground);
+      if (std::abs(along) > best) {
+        best = std::abs(along);
+        view_axis = k;
+        view_sign = along >= 0 ? 1 : -1;
+      }
+    }
+  }
+  Eigen::Vector3d w = axes.col(view_axis);
+  Eigen::Vector3d x = axes.col(view_axis == 2 ? 1 : 2);
   Eigen::Index largest = 0;
   x.cwiseAbs().maxCoeff(&largest);
   if (x[largest] < 0) x = -x;
+  if (view_sign != 0) {
+    view.x = x.cast<float>();
+    view.w = (view_sign * w).cast<float>();
+    view.y = (view_sign * w).cross(x).normalized().cast<float>();
+    return view;
+  }
   const Eigen::Vector3f wf = w.cast<float>();
   const int64_t facing = tbb::parallel_reduce(  // normals facing +w minus those facing -w
       tbb::blocked_range<size_t>(0, model.n_W.size(), kChunk), int64_t{0},
@@ -859,7 +896,7 @@ void WriteErrorMapPng(const std::filesystem::path& path, const WorkpieceModel& m
   DrawText(canvas, layout.margin, layout.header_y, header, kInk, s);
 
   if (stats.points > 0) {
-    const View view = ChooseView(model, stats);
+    const View view = ChooseView(model, state, stats);
     const Projection projection = Project(model, state, view);
     const Fit fit = FitPart(projection.all, layout.plot, layout.margin);
     Splat(model, state, view, projection, fit, colors, layout.plot, canvas);

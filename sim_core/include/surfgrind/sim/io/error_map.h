@@ -17,9 +17,11 @@ struct ErrorMapOptions {
 };
 
 // Renders the displaced surfels as shaded discs coloured by ErrorColor, viewed orthographically
-// along the direction in which the part is thinnest (its smallest principal axis, from the side
-// most normals face), with a colour bar labelled in mm (min, lower, upper, max) and a legend of
-// the class shares. Written atomically. Throws surfgrind::Error naming the file on I/O failure.
+// along a principal axis of the part: the one, from the side, that the ground surfels (d < d0)
+// face most, so a closed solid is seen from the face that was ground; with nothing ground, the
+// direction in which the part is thinnest (its smallest principal axis, from the side most
+// normals face). With a colour bar labelled in mm (min, lower, upper, max) and a legend of the
+// class shares. Written atomically. Throws surfgrind::Error naming the file on I/O failure.
 void WriteErrorMapPng(const std::filesystem::path& path, const WorkpieceModel& model,
                       const SurfelState& state, const ToleranceBand& band,
                       const ErrorMapOptions& options = {});
