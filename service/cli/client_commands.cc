@@ -512,6 +512,9 @@ void PrintHistogram(const v1::Histogram& h) {
   }
 }
 
+// How far from the query point the nearest surfel may be for its error to answer the query.
+constexpr double kNearSurfaceMm = 1.0;
+
 int RunQuery(const Client& client, const ClientOptions& o) {
   const bool json = o.connection.json;
   if (!o.at.empty()) {
@@ -534,6 +537,12 @@ int RunQuery(const Client& client, const ClientOptions& o) {
         std::printf("  surfel %u on patch %u at (%.3f, %.3f, %.3f) mm, %.3f mm away", p.surfel(),
                     p.patch_id(), p.surfel_mm().x(), p.surfel_mm().y(), p.surfel_mm().z(),
                     p.distance_mm());
+        // A point measured on the part lies within a fraction of a millimetre of a surfel; far
+        // from every surfel the answer is about some other place.
+        if (p.distance_mm() > kNearSurfaceMm) {
+          std::printf("  FAR: no surfel within %.0f mm, so this is not the error there",
+                      kNearSurfaceMm);
+        }
       }
       std::printf("\n");
     }

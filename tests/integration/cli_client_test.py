@@ -369,6 +369,12 @@ class Queries(unittest.TestCase):
         human = run_cli("query", self.job_id, *args)
         self.assertEqual(human.returncode, 0, human.stderr)
         self.assertIn("UNDERCUT", human.stdout)
+        self.assertNotIn("FAR", human.stdout)
+        # 10 mm above the plate: the nearest surfel's error is not the error there, and the
+        # human answer says so (the JSON carries distanceMm).
+        far = run_cli("query", self.job_id, "--at", "50.03,25.07,10.2")
+        self.assertEqual(far.returncode, 0, far.stderr)
+        self.assertIn("FAR: no surfel within 1 mm", far.stdout)
 
     def test_statistics_count_the_surfels_and_classes_of_the_ply(self):
         res = run_cli("query", self.job_id, "--stats", "--bins", "20", "--json")
