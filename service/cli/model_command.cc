@@ -84,6 +84,7 @@ void PrintSummary(const std::string& out_dir, const service::WorkpieceInputs& in
   for (const std::string& skipped : r.skipped_patches()) {
     std::printf("  skipped    %s\n", skipped.c_str());
   }
+  for (const std::string& warning : r.warnings()) std::printf("  warning    %s\n", warning.c_str());
   std::printf("  tolerance  [%+.4f, %+.4f] mm\n", r.lower_mm(), r.upper_mm());
   if (r.has_error()) {
     std::printf("  error      min %+.4f  max %+.4f  mean %+.4f  rms %.4f mm\n", r.error().min_mm(),

@@ -175,6 +175,9 @@ int RunSimulate(const SimulateOptions& o) {
     std::printf("surfgrind simulate: %s\n", o.out_dir.c_str());
     std::printf("  verdict    %s\n", result.verdict() == v1::PASS ? "PASS" : "REJECTED");
     for (const auto& reason : result.reasons()) std::printf("    - %s\n", reason.c_str());
+    for (const auto& warning : result.model().warnings()) {
+      std::printf("  warning    %s\n", warning.c_str());
+    }
     std::printf("  program    %s: %u programmed points, %u contact points, %u without contact\n",
                 program.name.c_str(), result.programmed_points(), result.contact_points(),
                 no_contact);

@@ -2,6 +2,10 @@
 
 #include <google/protobuf/util/json_util.h>
 
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
 #include "surfgrind/sim/error.h"
 #include "surfgrind/sim/io/atomic_file.h"
 
@@ -31,6 +35,9 @@ void FillHistogram(const sim::ErrorHistogram& h, v1::Histogram* hist) {
   for (uint64_t n : h.counts) hist->add_counts(n);
 }
 
+// A part fewer surfel spacings across than this is warned about.
+constexpr double kFewSpacings = 20;
+
 v1::ModelReport MakeModelReport(const sim::WorkpieceModel& model, const sim::Assessment& a,
                                 const sim::ErrorHistogram& h, const sim::ToleranceBand& band) {
   v1::ModelReport r;
@@ -45,6 +52,26 @@ v1::ModelReport MakeModelReport(const sim::WorkpieceModel& model, const sim::Ass
   if (a.with_stock() == 0) r.clear_error();  // there are no statistics to give (left unset)
   FillHistogram(h, r.mutable_histogram());
   for (const std::string& skipped : model.skipped_patches) r.add_skipped_patches(skipped);
+  // A part a few spacings across is most likely a unit mix-up (a STEP file in metres or inches
+  // read as mm, or a spacing in micrometres): say so, with the figures.
+  if (model.grid_surfel_count > 0) {
+    Eigen::Vector3f lo = Eigen::Vector3f::Constant(INFINITY), hi = -lo;
+    for (const Eigen::Vector3f& p : model.p_WB) {
+      lo = lo.cwiseMin(p);
+      hi = hi.cwiseMax(p);
+    }
+    std::vector<float> radius(model.radius_mm.begin(),
+                              model.radius_mm.begin() + static_cast<long>(model.grid_surfel_count));
+    std::nth_element(radius.begin(), radius.begin() + radius.size() / 2, radius.end());
+    const double spacing_mm = std::sqrt(2.0) * radius[radius.size() / 2];
+    const double across_mm = (hi - lo).norm();
+    if (spacing_mm > 0 && across_mm < kFewSpacings * spacing_mm) {
+      r.add_warnings("the part is only " + FormatNumber(std::round(across_mm * 1000) / 1000) +
+                     " mm across, " + FormatNumber(std::round(across_mm / spacing_mm)) +
+                     " surfel spacings: check the design's units (mm are expected) and the "
+                     "sampling spacing");
+    }
+  }
   r.set_hot_bytes_per_surfel(sim::kHotBytesPerSurfel);
   r.set_total_bytes_per_surfel(sim::kTotalBytesPerSurfel);
   return r;

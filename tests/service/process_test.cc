@@ -500,5 +500,18 @@ TEST(SimulationResult, WarnsOnceWhenTheSurfelsAreCoarseAgainstTheContactGrid) {
   EXPECT_TRUE(WarningsWith(fine, "coarse").empty());
 }
 
+TEST(SimulationResult, TheModelReportWarnsOfAPartOnlyAFewSpacingsAcross) {
+  // The 100 x 50 mm plate is 111.8 mm across: 112 spacings of 1 mm, no warning; at 10 mm (the
+  // sampler fits its grid to each 50 mm patch, so the spacing is at most 10 mm) fewer than 20
+  // spacings, a warning with the figures (as a STEP file in cm read as mm would give).
+  const std::string job = TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"pass", {20, 30}}});
+  EXPECT_EQ(SimulateJob(job).result.model().warnings_size(), 0);
+  const v1::SimulationResult coarse =
+      SimulateJob(Replace(job, R"("spacingMm": 1)", R"("spacingMm": 10)")).result;
+  ASSERT_EQ(coarse.model().warnings_size(), 1);
+  EXPECT_NE(coarse.model().warnings(0).find("only 111.803 mm across, "), std::string::npos)
+      << coarse.model().warnings(0);
+}
+
 }  // namespace
 }  // namespace surfgrind::service
