@@ -31,6 +31,7 @@ constexpr IntRange kShutdownGraceS{1, 3600};    // the server waits at least 1 s
                                                 // TimeoutStopSec must cover it
 constexpr IntRange kWorkers{0, 1024};           // 0 = one per core; beyond 1024 is a typo
 constexpr IntRange kQueueCapacity{1, 1000000};  // 0 would refuse every job
+constexpr IntRange kMaxAttempts{1, 1000};       // 1: a job interrupted by a crash is not rerun
 constexpr IntRange kMaxFinishedJobs{0, 1000000000};
 constexpr IntRange kMaxAgeDays{0, 36500};
 constexpr IntRange kMaxProgramPoints{1, 100000000};
@@ -57,7 +58,7 @@ const std::vector<TableSpec>& Tables() {
        {"listen", "allow_insecure_remote", "max_message_mib", "reflection", "shutdown_grace_s"}},
       {"tls", {"cert_file", "key_file", "client_ca_file"}},
       {"auth", {"tokens_file", "tokens"}},
-      {"workers", {"threads", "queue_capacity"}},
+      {"workers", {"threads", "queue_capacity", "max_attempts"}},
       {"store", {"directory", "max_finished_jobs", "max_age_days"}},
       {"log", {"format", "level", "file"}},
       {"metrics", {"listen"}},
@@ -615,6 +616,7 @@ void CheckKeys(const DaemonConfig& c) {
   CheckTokens(c);
   CheckRange(o.Where("workers.threads"), c.workers, kWorkers);
   CheckRange(o.Where("workers.queue_capacity"), c.queue_capacity, kQueueCapacity);
+  CheckRange(o.Where("workers.max_attempts"), c.max_attempts, kMaxAttempts);
   if (c.store_dir.empty()) {
     ThrowInvalid(o.Where("store.directory"), "must not be empty (the job store's folder)");
   }
@@ -892,6 +894,7 @@ DaemonConfig ParseConfig(std::string_view toml_text, const std::string& source_n
   t = r.Table(root, "workers");
   r.Int(t, "workers", "threads", kWorkers, c.workers);
   r.Int(t, "workers", "queue_capacity", kQueueCapacity, c.queue_capacity);
+  r.Int(t, "workers", "max_attempts", kMaxAttempts, c.max_attempts);
 
   t = r.Table(root, "store");
   r.Path(t, "store", "directory", c.store_dir);
@@ -1179,6 +1182,7 @@ std::string ToToml(const DaemonConfig& c, bool redact_tokens) {
   out << "\n[workers]\n";
   line("workers.threads", num(c.workers));
   line("workers.queue_capacity", num(c.queue_capacity));
+  line("workers.max_attempts", num(c.max_attempts));
   out << "\n[store]\n";
   line("store.directory", str(c.store_dir.string()));
   line("store.max_finished_jobs", num(c.max_finished_jobs));

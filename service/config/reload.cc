@@ -45,6 +45,7 @@ const std::vector<KeyRule>& Rules() {
        }},
       Member<&DaemonConfig::workers>("workers.threads", false),
       Member<&DaemonConfig::queue_capacity>("workers.queue_capacity", true),
+      Member<&DaemonConfig::max_attempts>("workers.max_attempts", false),
       Member<&DaemonConfig::store_dir>("store.directory", false),
       Member<&DaemonConfig::max_finished_jobs>("store.max_finished_jobs", true),
       Member<&DaemonConfig::max_age_days>("store.max_age_days", true),

@@ -78,6 +78,7 @@ daemon::ServerSettings SettingsOf(const config::DaemonConfig& c) {
   s.retention = RetentionOf(c);
   s.jobs.workers = config::EffectiveWorkers(c);
   s.jobs.queue_capacity = c.queue_capacity;
+  s.jobs.max_attempts = c.max_attempts;
   s.jobs.max_program_points = c.max_program_points;
   s.link.kind = c.release_link;
   s.link.directory = c.release_dir;

@@ -94,6 +94,7 @@ const std::vector<std::pair<std::string, bool>> kDocumentedKeys = {
     {"auth.tokens_file", true},
     {"workers.threads", false},
     {"workers.queue_capacity", true},
+    {"workers.max_attempts", false},
     {"store.directory", false},
     {"store.max_finished_jobs", true},
     {"store.max_age_days", true},
@@ -177,6 +178,7 @@ DaemonConfig EveryKeySet() {
   c.file_tokens = {{"plc", kSecretC, Role::kController}};
   c.workers = 3;
   c.queue_capacity = 5;
+  c.max_attempts = 2;
   c.store_dir = Dir() / "every/we\"ird\\store dir";
   c.max_finished_jobs = 0;
   c.max_age_days = 0;
@@ -470,6 +472,8 @@ INSTANTIATE_TEST_SUITE_P(
         // Out of range and enumerations.
         BadCase{"QueueCapacityZero", "[workers]\nqueue_capacity = 0\n",
                 "surfgrindd.toml: workers.queue_capacity", "must be >= 1, got 0"},
+        BadCase{"MaxAttemptsZero", "[workers]\nmax_attempts = 0\n",
+                "surfgrindd.toml: workers.max_attempts", "must be >= 1, got 0"},
         BadCase{"TooManyWorkers", "[workers]\nthreads = 5000\n", "surfgrindd.toml: workers.threads",
                 "must be <= 1024, got 5000"},
         BadCase{"NoGrace", "[server]\nshutdown_grace_s = 0\n",
@@ -1399,6 +1403,7 @@ TEST(ConfigReload, EachChangedKeyIsClassifiedAsDocumented) {
     if (key == "auth.tokens_file") one.file_tokens = every.file_tokens;  // contents only
     if (key == "workers.threads") one.workers = every.workers;
     if (key == "workers.queue_capacity") one.queue_capacity = every.queue_capacity;
+    if (key == "workers.max_attempts") one.max_attempts = every.max_attempts;
     if (key == "store.directory") one.store_dir = every.store_dir;
     if (key == "store.max_finished_jobs") one.max_finished_jobs = every.max_finished_jobs;
     if (key == "store.max_age_days") one.max_age_days = every.max_age_days;

@@ -108,6 +108,8 @@ struct DaemonConfig {
   int workers = 0;          // threads: simulation worker threads; 0 = one per core
   int queue_capacity = 64;  // queue_capacity: jobs waiting for a worker; beyond it, submissions
                             // are refused with RESOURCE_EXHAUSTED
+  int max_attempts = 5;     // max_attempts: a job the daemon died during this many times is
+                            // FAILED at the next start, not run again
 
   // [store] the SQLite job store and its retention.
   std::filesystem::path store_dir = "/var/lib/surfgrind";  // directory
