@@ -2,9 +2,7 @@
 
 #include <google/protobuf/util/json_util.h>
 
-#include <algorithm>
 #include <cmath>
-#include <vector>
 
 #include "surfgrind/sim/error.h"
 #include "surfgrind/sim/io/atomic_file.h"
@@ -60,10 +58,7 @@ v1::ModelReport MakeModelReport(const sim::WorkpieceModel& model, const sim::Ass
       lo = lo.cwiseMin(p);
       hi = hi.cwiseMax(p);
     }
-    std::vector<float> radius(model.radius_mm.begin(),
-                              model.radius_mm.begin() + static_cast<long>(model.grid_surfel_count));
-    std::nth_element(radius.begin(), radius.begin() + radius.size() / 2, radius.end());
-    const double spacing_mm = std::sqrt(2.0) * radius[radius.size() / 2];
+    const double spacing_mm = sim::TypicalSpacingMm(model);
     const double across_mm = (hi - lo).norm();
     if (spacing_mm > 0 && across_mm < kFewSpacings * spacing_mm) {
       r.add_warnings("the part is only " + FormatNumber(std::round(across_mm * 1000) / 1000) +

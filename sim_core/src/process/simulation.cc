@@ -28,7 +28,6 @@ ContactGrid MakeGrid(const WheelSpec& wheel, const ProcessSpec& p) {
   return g;
 }
 
-// The typical surfel spacing: sqrt(2) times the median grid-surfel radius (half a cell diagonal).
 // A relative pressure change of 1e-6 per iteration is far below what the removal resolves (the
 // force is still met to 1e-6 by the root find); it saves about a quarter of the CG iterations
 // against the solver's 1e-8 default (docs/PERFORMANCE.md).
@@ -42,13 +41,10 @@ ContactSolverOptions SolverOptions() {
 // a sixteen-lane window at any multiple of eight below nx (the narrow scatter's windows).
 size_t ScatterStride(int nx) { return (static_cast<size_t>(std::max(nx, 1)) - 1) / 8 * 8 + 16; }
 
+// The typical surfel spacing (1 mm for a model without grid surfels, which no step can touch).
 double SpacingEstimate(const WorkpieceModel& m) {
-  std::vector<float> r;
-  const size_t step = std::max<size_t>(1, m.grid_surfel_count / 4096);
-  for (size_t i = 0; i < m.grid_surfel_count; i += step) r.push_back(m.radius_mm[i]);
-  if (r.empty()) return 1.0;
-  std::nth_element(r.begin(), r.begin() + r.size() / 2, r.end());
-  return std::sqrt(2.0) * r[r.size() / 2];
+  const double h = TypicalSpacingMm(m);
+  return h > 0 ? h : 1.0;
 }
 
 }  // namespace
@@ -1308,16 +1304,7 @@ std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const
   // neighbour lists cross: problem boundary surfels of any patches within 0.75 of the grid
   // spacing of each other are linked, so a region runs on across the seam. A sorted hash of
   // their cells (of the link length) finds them.
-  std::vector<float> grid_radius;
-  for (size_t i = 0; i < model.grid_surfel_count; i += 1 + model.grid_surfel_count / 4096) {
-    grid_radius.push_back(model.radius_mm[i]);
-  }
-  double link_mm = 0;
-  if (!grid_radius.empty()) {
-    std::nth_element(grid_radius.begin(), grid_radius.begin() + grid_radius.size() / 2,
-                     grid_radius.end());
-    link_mm = 0.75 * std::sqrt(2.0) * grid_radius[grid_radius.size() / 2];
-  }
+  const double link_mm = 0.75 * TypicalSpacingMm(model);
   auto seam_cell = [&](const Eigen::Vector3f& p) {
     return Eigen::Vector3d((p.cast<double>() / link_mm).array().floor()).cast<int64_t>().eval();
   };

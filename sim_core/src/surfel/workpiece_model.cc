@@ -1,5 +1,6 @@
 #include "surfgrind/sim/surfel/workpiece_model.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <limits>
@@ -64,6 +65,15 @@ std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
   }
   model->timings.stock_ms = MsSince(t0);
   return model;
+}
+
+double TypicalSpacingMm(const WorkpieceModel& model) {
+  std::vector<float> r;
+  const size_t step = std::max<size_t>(1, model.grid_surfel_count / 4096);
+  for (size_t i = 0; i < model.grid_surfel_count; i += step) r.push_back(model.radius_mm[i]);
+  if (r.empty()) return 0;
+  std::nth_element(r.begin(), r.begin() + r.size() / 2, r.end());
+  return std::sqrt(2.0) * r[r.size() / 2];
 }
 
 }  // namespace surfgrind::sim

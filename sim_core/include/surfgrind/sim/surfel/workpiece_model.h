@@ -110,4 +110,8 @@ std::shared_ptr<const WorkpieceModel> BuildWorkpieceModel(
     std::span<const SurfacePatch* const> patches, const SamplingSpec& sampling,
     const StockSpec& stock, const BuildOptions& options = {});
 
+// The typical spacing of the grid surfels, mm: sqrt(2) times the median disc radius (half a
+// cell diagonal), from at most about 4,096 of them; 0 if the model has no grid surfels.
+double TypicalSpacingMm(const WorkpieceModel& model);
+
 }  // namespace surfgrind::sim
