@@ -17,6 +17,29 @@ namespace {
 // Errors are float; 0.1 um is far below any tolerance and prints without float noise.
 double RoundUm(double mm) { return std::round(mm * 1e4) / 1e4; }
 
+// A run of consecutive contact points of one path that share a condition (no contact, a contact
+// past the grid): [first, last], and the largest count seen in it. Reported as one warning when
+// it ends: the condition stops, the path changes, or the program ends.
+struct PointRun {
+  int first = -1, last = -1, most = 0;
+  int path = -1;
+  bool open() const { return first >= 0; }
+  int points() const { return last - first + 1; }
+  // "contact point 12 of path 'p'" or "contact points 41 to 81 of path 'p'".
+  std::string Where(const std::string& path_name) const {
+    std::string s = points() == 1 ? "contact point " : "contact points ";
+    s += std::to_string(first);
+    if (points() > 1) {
+      s += " to ";
+      s += std::to_string(last);
+    }
+    s += " of path '";
+    s += path_name;
+    s += "'";
+    return s;
+  }
+};
+
 // A segment shorter than this (1 nm) is a repeated point: Densify gives it no dwell.
 constexpr double kZeroSegmentMm = 1e-6;
 
@@ -119,7 +142,7 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   std::vector<double> fmin(paths, INFINITY), fmax(paths, 0), fsum(paths, 0);
   std::vector<uint32_t> fcount(paths, 0);
   uint32_t no_contact = 0, collisions = 0, off_grid = 0;
-  const double half_length_mm = -simulation.last_trace().grid.x0_mm;
+  const double half_length_mm = -simulation.grid().x0_mm;
   // Collected and sorted by contact point at the end: a run of no-contact points is only known
   // when it ends, and repeated points are known before the run.
   std::vector<sim::SimulationWarning> warnings;
@@ -149,65 +172,54 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   run.trace = hooks.trace;
   run.on_progress = hooks.on_progress;
   auto warn = [&](int point, std::string what) { warnings.push_back({point, std::move(what)}); };
-  // The open run of consecutive no-contact points within one path: [run_first, run_last].
-  int run_first = -1, run_last = -1;
-  auto close_run = [&] {
-    if (run_first < 0) return;
-    const int n = run_last - run_first + 1;
-    warn(run_first, n == 1 ? "no contact at contact point " + std::to_string(run_first) +
-                                 " of path '" + program.path_names[job.path_of[run_first]] + "'"
-                           : "no contact at contact points " + std::to_string(run_first) + " to " +
-                                 std::to_string(run_last) + " of path '" +
-                                 program.path_names[job.path_of[run_first]] + "' (" +
-                                 std::to_string(n) + " points)");
-    run_first = run_last = -1;
+  PointRun no_contact_run, off_grid_run;
+  auto close_no_contact = [&] {
+    const PointRun& nc = no_contact_run;
+    if (!nc.open()) return;
+    std::string what = "no contact at " + nc.Where(program.path_names[nc.path]);
+    if (nc.points() > 1) what += " (" + std::to_string(nc.points()) + " points)";
+    warn(nc.first, std::move(what));
+    no_contact_run = PointRun{};
   };
-  // The same for runs of points whose contact reaches past the grid's ends (with the most
-  // surfels off the grid in the run).
-  int off_first = -1, off_last = -1, off_most = 0;
-  auto close_off_run = [&] {
-    if (off_first < 0) return;
-    const int n = off_last - off_first + 1;
+  auto close_off_grid = [&] {
+    const PointRun& og = off_grid_run;
+    if (!og.open()) return;
     std::string what = "the contact runs past the contact grid's ends (x = +-";
     what += FormatNumber(RoundUm(half_length_mm));
-    what += " mm) at contact point";
-    what += n == 1 ? " " : "s ";
-    what += std::to_string(off_first);
-    if (n > 1) {
-      what += " to ";
-      what += std::to_string(off_last);
-    }
-    what += " of path '";
-    what += program.path_names[job.path_of[off_first]];
-    what += "' (";
-    if (n > 1) {
-      what += std::to_string(n);
+    what += " mm) at ";
+    what += og.Where(program.path_names[og.path]);
+    what += " (";
+    if (og.points() > 1) {
+      what += std::to_string(og.points());
       what += " points, ";
     }
     what += "up to ";
-    what += std::to_string(off_most);
+    what += std::to_string(og.most);
     what += " surfels in the rubber off the grid): raise cell.process.contactHalfLengthMm";
-    warn(off_first, std::move(what));
-    off_first = off_last = -1;
-    off_most = 0;
+    warn(og.first, std::move(what));
+    off_grid_run = PointRun{};
+  };
+  // Extends `pr` with point idx of `path` while `on`; a run never spans two paths.
+  auto extend = [](PointRun& pr, bool on, int idx, int path, int amount, auto&& close_run) {
+    if (pr.open() && (!on || pr.path != path)) close_run();
+    if (!on) return;
+    if (!pr.open()) {
+      pr.first = idx;
+      pr.path = path;
+    }
+    pr.last = idx;
+    pr.most = std::max(pr.most, amount);
   };
   run.on_point = [&](size_t k, const sim::ContactPointResult& r) {
     const int idx = static_cast<int>(k);
     const int path = job.path_of[k];
-    if (run_first >= 0 && (!r.no_contact || job.path_of[run_first] != path)) close_run();
+    extend(no_contact_run, r.no_contact, idx, path, 0, close_no_contact);
     // (A point that collides is rejected for that; its material off the grid adds nothing.)
     const bool off = r.off_grid_surfels > 0 && r.collision_surfels == 0;
-    if (off_first >= 0 && (!off || job.path_of[off_first] != path)) close_off_run();
-    if (off) {
-      ++off_grid;
-      if (off_first < 0) off_first = idx;
-      off_last = idx;
-      off_most = std::max(off_most, r.off_grid_surfels);
-    }
+    extend(off_grid_run, off, idx, path, r.off_grid_surfels, close_off_grid);
+    off_grid += off;
     if (r.no_contact) {
       ++no_contact;
-      if (run_first < 0) run_first = idx;
-      run_last = idx;
     } else {
       fmin[path] = std::min(fmin[path], r.force_n);
       fmax[path] = std::max(fmax[path], r.force_n);
@@ -239,8 +251,8 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   };
   auto t0 = Clock::now();
   sim::RunProgram(simulation, points, run);
-  close_run();
-  close_off_run();
+  close_no_contact();
+  close_off_grid();
   std::stable_sort(warnings.begin(), warnings.end(),
                    [](const sim::SimulationWarning& x, const sim::SimulationWarning& y) {
                      return x.contact_point < y.contact_point;
