@@ -3,7 +3,9 @@
 //   ./build/release/bench/process_bench --benchmark_counters_tabular=true
 #include <benchmark/benchmark.h>
 
+#include <algorithm>
 #include <cmath>
+#include <vector>
 
 #include "surfgrind/sim/geometry/nurbs.h"
 #include "surfgrind/sim/process/simulation.h"
@@ -117,6 +119,70 @@ BENCHMARK(BM_Program10k)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime()
     ->Iterations(1);
+
+// One step with the vector kernels capped at isa (0 baseline SSE2, 1 AVX2, 2 AVX-512; a cap the
+// CPU lacks runs the best it has, as the label says): the same plate and program as above.
+void BM_ContactStepIsa(benchmark::State& state) {
+  const VectorIsa before = LimitVectorIsa(static_cast<VectorIsa>(state.range(0)));
+  state.SetLabel(VectorIsaInUse() == VectorIsa::kAvx512 ? "avx512"
+                 : VectorIsaInUse() == VectorIsa::kAvx2 ? "avx2"
+                                                        : "baseline");
+  const Plate& plate = PlateOf(1000);
+  SurfelState s = MakeSurfelState(*plate.model);
+  ProcessSimulation sim(*plate.model, s, Wheel(ContactModel::kWinkler), ProcessSpec{});
+  const auto points = Program(plate.width_mm, 4000);
+  size_t k = 0;
+  for (auto _ : state) {
+    benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
+    ++k;
+    if (k % points.size() == 0) sim.FlushNormals();
+  }
+  state.SetItemsProcessed(static_cast<int64_t>(k));
+  LimitVectorIsa(before);
+}
+BENCHMARK(BM_ContactStepIsa)
+    ->ArgName("isa")
+    ->DenseRange(0, 2)
+    ->Unit(benchmark::kMicrosecond)
+    ->UseRealTime();
+
+// The Shepard gridding alone, as the step grids the 1 M plate: points 0.25 mm apart over the
+// footprint box of the default 64 x 64 grid (+-7.07 x +-12.5 mm, widened by the radius), in the
+// index's order (2 mm cells, then rows), heights a shallow paraboloid.
+void BM_ShepardGrid(benchmark::State& state) {
+  const VectorIsa before = LimitVectorIsa(static_cast<VectorIsa>(state.range(0)));
+  ContactGrid grid;
+  grid.nx = grid.ny = 64;
+  grid.x0_mm = -10.0 / std::sqrt(2.0);
+  grid.dx_mm = -2 * grid.x0_mm / 64;
+  grid.y0_mm = -12.5;
+  grid.dy_mm = 25.0 / 64;
+  const double r = std::max(grid.dx_mm, grid.dy_mm);
+  const double hx = -grid.x0_mm + r, hy = 12.5 + r, h = 0.25;
+  std::vector<float> x, y, z;
+  for (double cy = -hy; cy < hy; cy += 2) {
+    for (double cx = -hx; cx < hx; cx += 2) {
+      for (double py = cy; py < std::min(cy + 2, hy); py += h) {
+        for (double px = cx; px < std::min(cx + 2, hx); px += h) {
+          x.push_back(static_cast<float>(px + 0.0123));  // off the cell centres
+          y.push_back(static_cast<float>(py + 0.0371));
+          z.push_back(static_cast<float>(0.1 - (px * px + py * py) / 1000));
+        }
+      }
+    }
+  }
+  GriddingScratch scratch;
+  std::vector<float> height(64 * 64);
+  std::vector<uint8_t> mask(64 * 64);
+  for (auto _ : state) {
+    GridPoints(x, y, z, grid, {Gridding::kShepard, r}, scratch, height, mask);
+    benchmark::DoNotOptimize(height.data());
+  }
+  state.SetItemsProcessed(static_cast<int64_t>(state.iterations() * x.size()));
+  state.counters["points"] = static_cast<double>(x.size());
+  LimitVectorIsa(before);
+}
+BENCHMARK(BM_ShepardGrid)->ArgName("isa")->DenseRange(0, 2)->Unit(benchmark::kMicrosecond);
 
 }  // namespace
 }  // namespace surfgrind::sim

@@ -5,6 +5,7 @@
 
 #include <gtest/gtest.h>
 
+#include <bit>
 #include <cmath>
 #include <random>
 
@@ -250,6 +251,19 @@ TEST(Gridding, ShepardScatterMatchesTheDefinitionOnNarrowWideAndTallStencils) {
       ASSERT_EQ(height_soa[k], height[k]);
     }
     EXPECT_GT(covered, static_cast<int>(truth.size() / 4)) << c.why;
+    // So do the baseline, AVX2 and AVX-512 versions (those this CPU has): the same bits.
+    for (VectorIsa cap : {VectorIsa::kBaseline, VectorIsa::kAvx2, VectorIsa::kAvx512}) {
+      const VectorIsa before = LimitVectorIsa(cap);
+      std::vector<float> height_cap(truth.size());
+      std::vector<uint8_t> mask_cap(truth.size());
+      GridPoints(x, y, zz, g, {Gridding::kShepard, c.radius_mm}, scratch, height_cap, mask_cap);
+      LimitVectorIsa(before);
+      for (size_t k = 0; k < truth.size(); ++k) {
+        ASSERT_EQ(mask_cap[k], mask[k]) << c.why << ", cap " << static_cast<int>(cap);
+        ASSERT_EQ(std::bit_cast<uint32_t>(height_cap[k]), std::bit_cast<uint32_t>(height[k]))
+            << c.why << ", cap " << static_cast<int>(cap) << ", cell " << k;
+      }
+    }
   }
 }
 
@@ -386,6 +400,26 @@ PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
 }
 
 }  // namespace pass
+
+TEST(Process, TheVectorVersionsGiveThePlatePassBitForBit) {
+  // The step's localisation, gridding and removal scan under each cap (those this CPU has):
+  // the removed volume is a sum over every lowered surfel, so one differing bit shows.
+  pass::PassSetup s;
+  s.spacing_mm = 0.25;  // surfels as dense as the grid's cells: the four-column scatter
+  double best = 0;
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
+    const VectorIsa before = LimitVectorIsa(cap);
+    const pass::PassResult r = pass::RunPass(s);
+    LimitVectorIsa(before);
+    if (cap == VectorIsa::kAvx512) {
+      best = r.removed_mm3;
+      ASSERT_NEAR(best, 60, 1);
+    } else {
+      EXPECT_EQ(std::bit_cast<uint64_t>(r.removed_mm3), std::bit_cast<uint64_t>(best))
+          << "cap " << static_cast<int>(cap) << ": " << r.removed_mm3 << " against " << best;
+    }
+  }
+}
 
 TEST(Process, PlatePassRemovesHammannsVolume) {
   // Hammann integrated over a straight pass at constant force: V = C_A K_A k_t V_b F L / V_w.

@@ -6,10 +6,13 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <deque>
 #include <stdexcept>
+
+#include "process/scatter_kernel.h"
 
 namespace surfgrind::sim {
 namespace {
@@ -121,19 +124,33 @@ double ProcessSimulation::belt_factor() const {
 
 namespace {
 
-// Vector lanes in GCC's vector types: SSE2 (the build's baseline) or AVX2 in the clones. GCC left
-// the plain loops scalar; these compile to packed instructions (docs/PERFORMANCE.md).
-using V4f = float __attribute__((vector_size(16)));
-using V4i = int32_t __attribute__((vector_size(16)));
-using V8f = float __attribute__((vector_size(32)));
-using V8i = int32_t __attribute__((vector_size(32)));
+std::atomic<int> vector_isa_cap{static_cast<int>(VectorIsa::kAvx512)};
 
-inline V4f Load4(const float* p) {
-  V4f v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
+VectorIsa BestVectorIsa() {
+  static const VectorIsa best = [] {
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") &&
+        __builtin_cpu_supports("avx512vl")) {
+      return VectorIsa::kAvx512;
+    }
+    return __builtin_cpu_supports("avx2") ? VectorIsa::kAvx2 : VectorIsa::kBaseline;
+  }();
+  return best;
 }
-inline void Store4(float* p, V4f v) { std::memcpy(p, &v, sizeof v); }
+
+}  // namespace
+
+VectorIsa LimitVectorIsa(VectorIsa cap) {
+  return static_cast<VectorIsa>(vector_isa_cap.exchange(static_cast<int>(cap)));
+}
+
+VectorIsa VectorIsaInUse() {
+  return static_cast<VectorIsa>(
+      std::min(static_cast<int>(BestVectorIsa()), vector_isa_cap.load(std::memory_order_relaxed)));
+}
+
+namespace {
+
+using namespace internal;  // the scatter kernel's layout, constants and vector types
 
 // floor and ceil of x clamped to +-4e6 (exact there): SSE2 has no rounding instruction, and the
 // libm calls cost more than the rest of a point's stencil setup.
@@ -148,263 +165,6 @@ inline int CeilClamped(float x) {
   x = x < 4e6f ? x : 4e6f;
   const int t = static_cast<int>(x);
   return t + (x > static_cast<float>(t));
-}
-
-// The Shepard scatter's accumulators: rows of `stride` >= nx + 3 floats (the vector overhang
-// past the last column lands in the row's pad), ny + 1 rows (the second row of a pair may be the
-// pad row below the grid). Cell centres cx[i] (i < stride) and cy[j] (j <= ny).
-struct ScatterLayout {
-  int nx = 0, ny = 0;
-  size_t stride = 0;
-  float r2 = 0, r = 0, inv_dx = 0, inv_dy = 0, x0 = 0, y0 = 0, dx = 0, dy = 0;
-  const float* cx = nullptr;
-  const float* cy = nullptr;
-};
-
-// Shepard, power 2; the floor (1e-6 mm)^2 makes a point on a centre dominate it.
-constexpr float kShepardFloorMm2 = 1e-12f;
-
-// floor and ceil for eight lanes (clamped to +-4e6, exact there), as FloorClamped/CeilClamped.
-// By reference: a 32-byte vector by value would have a different ABI in the AVX2 clone.
-inline void FloorClamped8(const V8f& v, V8i& out) {
-  V8f x = v > -4e6f ? v : -4e6f;
-  x = x < 4e6f ? x : 4e6f;
-  const V8i t = __builtin_convertvector(x, V8i);
-  out = t + (x < __builtin_convertvector(t, V8f));  // a true comparison is -1
-}
-inline void CeilClamped8(const V8f& v, V8i& out) {
-  V8f x = v > -4e6f ? v : -4e6f;
-  x = x < 4e6f ? x : 4e6f;
-  const V8i t = __builtin_convertvector(x, V8i);
-  out = t - (x > __builtin_convertvector(t, V8f));
-}
-inline void Load8(const float* p, V8f& v) { std::memcpy(&v, p, sizeof v); }
-inline void Store8(float* p, const V8f& v) { std::memcpy(p, &v, sizeof v); }
-inline void Store8(int32_t* p, const V8i& v) { std::memcpy(p, &v, sizeof v); }
-
-// The narrow scatter's staging slots: each point has four slots of kSlot floats (its weights of
-// stencil row 0, of row 1, then its weighted heights of row 0 and of row 1), each twelve zeros
-// and then the four values of columns is .. is + 3. An unaligned eight-lane load at slot + 12 - s
-// (s = is mod 8) puts the four values in window lanes s .. s + 3 and zeros in the others, and
-// one at slot + 20 - s the lanes past eight in the next eight lanes; the loads reach at most
-// twelve floats into the next slot, whose first twelve are zeros (the last point has a pad slot).
-constexpr int kSlot = 16, kSlotsPerPoint = 4;
-constexpr size_t kScatterBlock = 64;  // points per block
-constexpr size_t kScatterSlots = (kScatterBlock + 1) * kSlotsPerPoint * kSlot;
-
-// For eight points: v[c + 4 r] holds stencil place (c, r) (column is + c of row j0 + r) of the
-// eight points (lane q = point q); writes each point's row r values (four columns) to its slot
-// `first + r` (slots at `slots`, kSlotsPerPoint * kSlot floats per point), at offset 12.
-inline void TransposeToSlots(const V8f* v, float* slots, int first) {
-  for (int r = 0; r < 2; ++r) {
-    const V8f* p = v + 4 * r;
-    const V8f t0 = __builtin_shufflevector(p[0], p[1], 0, 8, 1, 9, 4, 12, 5, 13);
-    const V8f t1 = __builtin_shufflevector(p[0], p[1], 2, 10, 3, 11, 6, 14, 7, 15);
-    const V8f t2 = __builtin_shufflevector(p[2], p[3], 0, 8, 1, 9, 4, 12, 5, 13);
-    const V8f t3 = __builtin_shufflevector(p[2], p[3], 2, 10, 3, 11, 6, 14, 7, 15);
-    // s_k: row r's four places of point k (low half) and of point k + 4 (high half).
-    const V8f s[4] = {__builtin_shufflevector(t0, t2, 0, 1, 8, 9, 4, 5, 12, 13),
-                      __builtin_shufflevector(t0, t2, 2, 3, 10, 11, 6, 7, 14, 15),
-                      __builtin_shufflevector(t1, t3, 0, 1, 8, 9, 4, 5, 12, 13),
-                      __builtin_shufflevector(t1, t3, 2, 3, 10, 11, 6, 7, 14, 15)};
-    for (int k = 0; k < 4; ++k) {
-      float* lo = slots + (kSlotsPerPoint * k + first + r) * kSlot + 12;
-      float* hi = slots + (kSlotsPerPoint * (k + 4) + first + r) * kSlot + 12;
-      Store4(lo, __builtin_shufflevector(s[k], s[k], 0, 1, 2, 3));
-      Store4(hi, __builtin_shufflevector(s[k], s[k], 4, 5, 6, 7));
-    }
-  }
-}
-
-// Adds a point's staged values (p = its first slot + 12 - s) to the sixteen-lane windows of
-// its two rows: weights of row 0 (low, high eight lanes), of row 1, then the weighted heights.
-inline void AddSlots(const float* p, V8f& wa0, V8f& wa1, V8f& wb0, V8f& wb1, V8f& za0, V8f& za1,
-                     V8f& zb0, V8f& zb1) {
-  V8f v;
-  Load8(p, v);
-  wa0 += v;
-  Load8(p + 8, v);
-  wa1 += v;
-  Load8(p + kSlot, v);
-  wb0 += v;
-  Load8(p + kSlot + 8, v);
-  wb1 += v;
-  Load8(p + 2 * kSlot, v);
-  za0 += v;
-  Load8(p + 2 * kSlot + 8, v);
-  za1 += v;
-  Load8(p + 3 * kSlot, v);
-  zb0 += v;
-  Load8(p + 3 * kSlot + 8, v);
-  zb1 += v;
-}
-
-// Stencils of at most four columns (2 r < 4 dx; the default 64 x 64 grid has 2 r = 3.5 dx): a
-// point's stencil lies in a window of sixteen columns (two eight-lane vectors) at the multiple
-// of eight below its first column, in two rows. Points go in blocks, and the weights are
-// computed eight points at a time with a point per lane: each point's first column and rows,
-// then for each of the eight stencil places (four columns of two rows) its squared distance and
-// weight, the column centres computed as the table has them (x0 + (i + 0.5) dx). A transpose
-// writes each point's values to its staging slots. The adds then go point after point into
-// eight accumulator vectors held in registers (two rows, two halves, weights and weighted
-// heights) while consecutive points share a window, which they mostly do (the surfels come in
-// the index's cell order); a change of window stores them and loads the next (same addresses
-// and sizes, so the loads are forwarded from the stores). Lanes outside the radius add exactly
-// nothing, so each cell sums the same terms in the same order as a scalar loop would.
-__attribute__((target_clones("avx2", "default"))) void ScatterNarrow(
-    const float* xs, const float* ys, const float* zs, size_t stride, size_t n,
-    const ScatterLayout& g, float* wsum, float* zsum, float* slot_buffer) {
-  constexpr size_t kBlock = kScatterBlock;
-  alignas(32) float bx[kBlock], by[kBlock], bz[kBlock];
-  alignas(32) int32_t first_col[kBlock], row0[kBlock], row1[kBlock];
-  // Per point: its window's first accumulator (row j0, the multiple of eight below its first
-  // column; -1: the stencil misses the grid) and the first column's place in it.
-  alignas(32) int32_t window[kBlock], shift[kBlock];
-  // The staging slots (kScatterSlots floats, one pad point past the block, zeros where no value
-  // is written: only the values are written below, so the zeros stay).
-  float* const slots = slot_buffer;
-  const size_t row = g.stride;
-  // The accumulators in registers: window `at` (-1: none yet), rows j0 and j0 + 1, low and
-  // high eight columns.
-  int32_t at = -1;
-  V8f wa0{}, wa1{}, wb0{}, wb1{}, za0{}, za1{}, zb0{}, zb1{};
-  auto store_window = [&] {
-    Store8(wsum + at, wa0);
-    Store8(wsum + at + 8, wa1);
-    Store8(wsum + at + row, wb0);
-    Store8(wsum + at + row + 8, wb1);
-    Store8(zsum + at, za0);
-    Store8(zsum + at + 8, za1);
-    Store8(zsum + at + row, zb0);
-    Store8(zsum + at + row + 8, zb1);
-  };
-  auto load_window = [&] {
-    Load8(wsum + at, wa0);
-    Load8(wsum + at + 8, wa1);
-    Load8(wsum + at + row, wb0);
-    Load8(wsum + at + row + 8, wb1);
-    Load8(zsum + at, za0);
-    Load8(zsum + at + 8, za1);
-    Load8(zsum + at + row, zb0);
-    Load8(zsum + at + row + 8, zb1);
-  };
-  for (size_t k0 = 0; k0 < n; k0 += kBlock) {
-    const size_t m = std::min(kBlock, n - k0);
-    for (size_t l = 0; l < m; ++l) {
-      bx[l] = xs[(k0 + l) * stride];
-      by[l] = ys[(k0 + l) * stride];
-      bz[l] = zs[(k0 + l) * stride];
-    }
-    for (size_t l = m; l < (m + 7) / 8 * 8; ++l) bx[l] = by[l] = bz[l] = 0;  // lanes never used
-    V8i tall{};  // any stencil of more than two rows in the block
-    for (size_t l = 0; l < m; l += 8) {
-      V8f qx, qy, qz;
-      Load8(bx + l, qx);
-      Load8(by + l, qy);
-      Load8(bz + l, qz);
-      // The first column within the radius, and the rows within it.
-      V8i is, j0, j1;
-      CeilClamped8((qx - g.r - g.x0) * g.inv_dx - 0.5f, is);
-      CeilClamped8((qy - g.r - g.y0) * g.inv_dy - 0.5f, j0);
-      FloorClamped8((qy + g.r - g.y0) * g.inv_dy - 0.5f, j1);
-      const V8i zero = V8i{}, last_row = V8i{} + (g.ny - 1);
-      const V8i js = j0 > zero ? j0 : zero;
-      const V8i is0 = is > zero ? is : zero;
-      const V8i je = j1 < last_row ? j1 : last_row;
-      Store8(first_col + l, is0);
-      Store8(row0 + l, js);
-      Store8(row1 + l, je);
-      const V8i hits = (is < g.nx) & (js <= je);
-      tall |= hits & (je > js + 1);
-      const V8i s = is0 & 7;
-      Store8(window + l, hits ? js * static_cast<int32_t>(row) + (is0 - s) : V8i{} - 1);
-      Store8(shift + l, s);
-      // The row centres as the table has them: y0 + (j + 0.5) dy.
-      const V8f jf = __builtin_convertvector(js, V8f);
-      const V8f dya = qy - (g.y0 + (jf + 0.5f) * g.dy);
-      const V8f dyb = qy - (g.y0 + ((jf + 1.0f) + 0.5f) * g.dy);
-      const V8f dya2 = dya * dya, dyb2 = dyb * dyb;
-      const V8f isf = __builtin_convertvector(is0, V8f);
-      V8f w[8], wz[8];  // place c + 4 r: column is + c of row j0 + r
-      for (int c = 0; c < 4; ++c) {
-        const V8f ddx = qx - (g.x0 + ((isf + static_cast<float>(c)) + 0.5f) * g.dx);
-        const V8f ddx2 = ddx * ddx;
-        for (int r = 0; r < 2; ++r) {
-          const V8f d2 = ddx2 + (r == 0 ? dya2 : dyb2);
-          const V8i in = d2 <= g.r2;
-          w[c + 4 * r] =
-              reinterpret_cast<V8f>(reinterpret_cast<V8i>(1.0f / (d2 + kShepardFloorMm2)) & in);
-          // Masked too, so that a non-finite z leaves the cells outside its stencil alone.
-          wz[c + 4 * r] = reinterpret_cast<V8f>(reinterpret_cast<V8i>(w[c + 4 * r] * qz) & in);
-        }
-      }
-      float* block_slots = slots + l * kSlotsPerPoint * kSlot;
-      TransposeToSlots(w, block_slots, 0);
-      TransposeToSlots(wz, block_slots, 2);
-    }
-    bool any_tall = false;
-    for (int q = 0; q < 8; ++q) any_tall |= tall[q] != 0;
-    if (!any_tall) {
-      for (size_t l = 0; l < m; ++l) {
-        const int32_t wl = window[l];
-        if (wl < 0) continue;
-        if (wl != at) {
-          if (at >= 0) store_window();
-          at = wl;
-          load_window();
-        }
-        const float* p = slots + l * kSlotsPerPoint * kSlot + 12 - shift[l];
-        AddSlots(p, wa0, wa1, wb0, wb1, za0, za1, zb0, zb1);
-      }
-      continue;
-    }
-    // A block with a stencil of three rows or more (the radius reaches past two row pitches):
-    // point after point straight to memory, the rows past the second one pair at a time.
-    if (at >= 0) store_window();
-    at = -1;
-    for (size_t l = 0; l < m; ++l) {
-      const int32_t wl = window[l];
-      if (wl < 0) continue;
-      V8f v0, v1, v2, v3, v4, v5, v6, v7;
-      Load8(wsum + wl, v0);
-      Load8(wsum + wl + 8, v1);
-      Load8(wsum + wl + row, v2);
-      Load8(wsum + wl + row + 8, v3);
-      Load8(zsum + wl, v4);
-      Load8(zsum + wl + 8, v5);
-      Load8(zsum + wl + row, v6);
-      Load8(zsum + wl + row + 8, v7);
-      AddSlots(slots + l * kSlotsPerPoint * kSlot + 12 - shift[l], v0, v1, v2, v3, v4, v5, v6, v7);
-      Store8(wsum + wl, v0);
-      Store8(wsum + wl + 8, v1);
-      Store8(wsum + wl + row, v2);
-      Store8(wsum + wl + row + 8, v3);
-      Store8(zsum + wl, v4);
-      Store8(zsum + wl + 8, v5);
-      Store8(zsum + wl + row, v6);
-      Store8(zsum + wl + row + 8, v7);
-      const int is = first_col[l], j0 = row0[l], j1 = row1[l];
-      const float qx = bx[l], qy = by[l], qz = bz[l];
-      const V4f ddx = qx - Load4(g.cx + is);
-      const V4f ddx2 = ddx * ddx;
-      for (int j = j0 + 2; j <= j1; j += 2) {
-        const float da = qy - g.cy[j], db = qy - g.cy[j + 1];
-        const float a2 = da * da, b2 = db * db;
-        const V8f d2 = __builtin_shufflevector(ddx2 + a2, ddx2 + b2, 0, 1, 2, 3, 4, 5, 6, 7);
-        const V8i in = d2 <= g.r2;
-        const V8f wj =
-            reinterpret_cast<V8f>(reinterpret_cast<V8i>(1.0f / (d2 + kShepardFloorMm2)) & in);
-        const V8f wzj = reinterpret_cast<V8f>(reinterpret_cast<V8i>(wj * qz) & in);
-        float* wsj = wsum + row * j + is;
-        float* zsj = zsum + row * j + is;
-        Store4(wsj, Load4(wsj) + __builtin_shufflevector(wj, wj, 0, 1, 2, 3));
-        Store4(wsj + row, Load4(wsj + row) + __builtin_shufflevector(wj, wj, 4, 5, 6, 7));
-        Store4(zsj, Load4(zsj) + __builtin_shufflevector(wzj, wzj, 0, 1, 2, 3));
-        Store4(zsj + row, Load4(zsj + row) + __builtin_shufflevector(wzj, wzj, 4, 5, 6, 7));
-      }
-    }
-  }
-  if (at >= 0) store_window();
 }
 
 // Any stencil: rows one by one, columns four at a time, lanes past the last column masked.
@@ -509,7 +269,15 @@ void ShepardScatter(const float* xs, const float* ys, const float* zs, size_t st
   // columns); the margin keeps float rounding of the first column on the safe side.
   if (2 * radius_mm < 3.99 * grid.dx_mm) {
     if (scratch.slots.size() != kScatterSlots) scratch.slots.assign(kScatterSlots, 0.0f);
-    ScatterNarrow(xs, ys, zs, stride, n, g, wsum, zsum, scratch.slots.data());
+    float* const slots = scratch.slots.data();
+    const VectorIsa isa = VectorIsaInUse();
+    if (isa == VectorIsa::kAvx512) {
+      internal::ScatterNarrowAvx512(xs, ys, zs, stride, n, g, wsum, zsum, slots);
+    } else if (isa == VectorIsa::kAvx2) {
+      internal::ScatterNarrowAvx2(xs, ys, zs, stride, n, g, wsum, zsum, slots);
+    } else {
+      ScatterNarrowT<8>(xs, ys, zs, stride, n, g, wsum, zsum, slots);
+    }
   } else {
     ScatterWide(xs, ys, zs, stride, n, g, wsum, zsum);
   }
@@ -751,7 +519,7 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
 
 size_t Localise(const SurfelIndex::CellOrder& c, size_t begin, size_t end, const LocaliseParams& p,
                 const LocalBuffers& out, size_t n) {
-  static const bool avx2 = __builtin_cpu_supports("avx2");
+  const bool avx2 = VectorIsaInUse() >= VectorIsa::kAvx2;
   return avx2 ? LocaliseAvx2(c, begin, end, p, out, n) : LocaliseScalar(c, begin, end, p, out, n);
 }
 
@@ -935,7 +703,7 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
 
 void ScanRemoval(const float* xs, const float* ys, const float* zs, const float* cs, size_t n,
                  const RemovalScan& f, RemovalLists& out) {
-  static const bool avx2 = __builtin_cpu_supports("avx2");
+  const bool avx2 = VectorIsaInUse() >= VectorIsa::kAvx2;
   out.n_lowered = out.n_collide = 0;
   if (avx2) {
     ScanRemovalAvx2(xs, ys, zs, cs, n, f, out);
