@@ -435,7 +435,9 @@ struct Pass {
   double base_boost;
   // Over the first kRunInMm the feed is slowed by on average this factor, most at the edge (a
   // linear ramp): there the contact has not yet swept the material ahead of it, so a steady feed
-  // leaves the first millimetres short (35 % at the edge, 9 % at 2.5 mm in a single pass).
+  // leaves the first millimetres short. (The force presses on the material under the wheel only,
+  // which makes up much of that; before the simulator masked the cells past a free edge it took
+  // twice the slowdown.)
   double run_in_slowdown;
   // The first point this far before the base edge, along the pass, so that the wheel is already
   // on the corner where the base edge meets the crease.
@@ -452,8 +454,8 @@ struct ProgramSpec {
 constexpr int kSegments = 70;
 constexpr double kRunInMm = 2.0;
 // Over the last kRunInMm the feed is this much faster: as the contact runs off the outlet edge
-// the force presses on less and less material.
-constexpr double kRunOutSpeedup = 1.3;
+// the force presses on less and less material (found with the simulator).
+constexpr double kRunOutSpeedup = 1.75;
 
 std::vector<double> PassParameters() {
   std::vector<double> u;
@@ -588,9 +590,11 @@ ProgramSpec FaucetRejectProgram() {
 //   rounded face edge stops about 3 mm short of it), and slightly more toward the wide base.
 // - Per-pass depth shares from two rounds of simulation: with this order the removal drifts
 //   about 10 % toward the thick +y side, so the -y passes take more than the allowance and the
-//   +y passes less (the programmed volume, 1979 mm^3, is what the simulator removes).
+//   +y passes less (the simulator removes 1963 mm^3).
 // - A run-in: slower over the first 2 mm, most at the edge, and a 1 mm run-on for the outer
-//   passes onto the corners where the base edge meets the creases; a faster run-out.
+//   passes onto the corners where the base edge meets the creases; a faster run-out. Their
+//   factors were found again once the simulator stopped gridding material past the part's
+//   free edges (the old ones, tuned to that, gouged the base edge and the outlet).
 ProgramSpec FaucetPassProgram() {
   struct Row {
     int k;  // 0 at the -y crease .. 8 at the +y crease
@@ -599,15 +603,15 @@ ProgramSpec FaucetPassProgram() {
   constexpr int kPasses = 9;
   // In the order they run.
   constexpr std::array<Row, kPasses> kRows = {{
-      {0, 1.3392, 1.14, 1.75, 0.04, 1.0},
-      {2, 0.9858, 1.9, 0, 0, 0},
-      {4, 0.99882, 1.9, 0, 0, 0},
-      {6, 0.87792, 1.9, 0, 0, 0},
-      {8, 1.116, 1.425, 1.75, 0.15, 1.0},
-      {1, 1.03602, 1.9, 0, 0, 0},
-      {3, 1.04904, 1.9, 0, 0, 0},
-      {5, 1.0695, 1.9, 0, 0, 0},
-      {7, 0.82212, 1.33, 0, 0, 0},
+      {0, 1.3392, 1.07, 1.75, 0.02, 1.0},
+      {2, 0.9858, 1.45, 0, 0, 0},
+      {4, 0.99882, 1.45, 0, 0, 0},
+      {6, 0.87792, 1.45, 0, 0, 0},
+      {8, 1.116, 1.212, 1.75, 0.075, 1.0},
+      {1, 1.03602, 1.45, 0, 0, 0},
+      {3, 1.04904, 1.45, 0, 0, 0},
+      {5, 1.0695, 1.45, 0, 0, 0},
+      {7, 0.82212, 1.165, 0, 0, 0},
   }};
   ProgramSpec program{"faucet-pass", {}};
   for (const Row& row : kRows) {

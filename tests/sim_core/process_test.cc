@@ -342,6 +342,8 @@ namespace pass {
 struct PassSetup {
   double force_n = 20, feed_mm_s = 10, belt_m_s = 20, spacing_mm = 0.5, step_mm = 0.25;
   ContactModel model = ContactModel::kWinkler;
+  double y_mm = 25;         // the pass line; near 0 or 50 the face hangs over the plate's edge
+  bool two_plates = false;  // two 50 x 50 mm faces sharing the edge x = 50, not one plate
 };
 
 struct PassResult {
@@ -349,12 +351,26 @@ struct PassResult {
   double mid_depth_mm = 0;  // removal at the middle of the pass, on the pass line
   double force_min = 1e9, force_max = 0;
   int no_contact = 0, unconverged = 0;
+  // At the middle point: unmasked cells whose centre lies off the part (y < 0 or y > 50), and
+  // masked cells whose centre lies on it more than a cell from its edges.
+  int cells_off_part = 0, cells_on_part_masked = 0;
 };
 
 const double kCa = 2.5e-5, kKa = 1.0;
 
+std::shared_ptr<const WorkpieceModel> PassModel(const PassSetup& s) {
+  if (!s.two_plates) return Build(testing::Plate(), s.spacing_mm, 0.2);
+  NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
+  for (auto& cp : right.control_points) cp.x() += 50;
+  const NurbsPatch a(left, "patches[0]"), b(right, "patches[1]");
+  const SurfacePatch* patches[] = {&a, &b};
+  StockSpec stock;
+  stock.uniform_allowance_mm = 0.2;
+  return BuildWorkpieceModel(std::span(patches, 2), {s.spacing_mm, s.spacing_mm / 2}, stock);
+}
+
 PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
-  const auto m = Build(testing::Plate(), s.spacing_mm, 0.2);
+  const auto m = PassModel(s);
   SurfelState state = MakeSurfelState(*m);
   WheelSpec wheel;  // the plate_pass.json wheel
   wheel.radius_mm = 50;
@@ -371,7 +387,7 @@ PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
   ProcessSimulation sim(*m, state, wheel, process);
   std::vector<PathPoint> path(2);
   for (int k = 0; k < 2; ++k) {
-    path[k].p_WC = Eigen::Vector3d(20 + 60 * k, 25, 0.2);
+    path[k].p_WC = Eigen::Vector3d(20 + 60 * k, s.y_mm, 0.2);
     path[k].force_n = s.force_n;
     path[k].feed_mm_s = s.feed_mm_s;
   }
@@ -379,7 +395,21 @@ PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
   PassResult r;
   for (size_t k = 0; k < points.size(); ++k) {
     if (k == 2 && allocations) *allocations = g_allocations.load();
-    const ContactPointResult c = sim.Step(points[k], static_cast<int>(k));
+    const bool middle = k == points.size() / 2 && !allocations;  // a trace allocates
+    const ContactPointResult c = sim.Step(points[k], static_cast<int>(k), {.trace = middle});
+    if (middle) {
+      const ContactTrace& t = sim.last_trace();
+      const ContactGrid& g = t.grid;
+      for (int j = 0; j < g.ny; ++j) {
+        for (int i = 0; i < g.nx; ++i) {
+          // The contact frame is the workpiece frame moved to the contact point here.
+          const double y = points[k].p_WC.y() + g.y0_mm + (j + 0.5) * g.dy_mm;
+          const bool mask = t.mask[static_cast<size_t>(g.nx) * j + i] != 0;
+          r.cells_off_part += mask && (y < 0 || y > 50);
+          r.cells_on_part_masked += !mask && y > g.dy_mm && y < 50 - g.dy_mm;
+        }
+      }
+    }
     r.no_contact += c.no_contact;
     r.unconverged += !c.converged;
     r.force_min = std::min(r.force_min, c.force_n);
@@ -432,6 +462,44 @@ TEST(Process, PlatePassRemovesHammannsVolume) {
   const double expected =
       pass::kCa * pass::kKa * 1.0 * 1000 * s.belt_m_s * s.force_n * 60.0 / s.feed_mm_s;
   EXPECT_NEAR(r.removed_mm3, expected, 0.01 * expected);
+}
+
+TEST(Process, AFaceOverTheEdgeRemovesHammannsVolumeAndGridsNothingBeyondIt) {
+  // The face half over the plate's edge (y = 0), three quarters (y = -6.25), a quarter
+  // (y = 6.25): the part carries the whole force, so the volume is Hammann's still. The cells
+  // the gridding radius reaches past the edge hold no material: masked, not extrapolated from
+  // the edge's points (which carried part of the force and lost its removal: -4 to -6 %).
+  for (ContactModel model : {ContactModel::kWinkler, ContactModel::kElasticLayer}) {
+    for (double y : {0.0, -6.25, 6.25}) {
+      pass::PassSetup s;
+      s.model = model;
+      s.spacing_mm = 0.25;
+      s.y_mm = y;
+      const pass::PassResult r = pass::RunPass(s);
+      const double expected =
+          pass::kCa * pass::kKa * 1.0 * 1000 * s.belt_m_s * s.force_n * 60.0 / s.feed_mm_s;
+      // Cells count whole where their centre is on the part: up to half a cell (0.2 mm) of
+      // the 6 to 19 mm of face on the part too much or too little.
+      EXPECT_NEAR(r.removed_mm3, expected, 0.02 * expected)
+          << "model " << static_cast<int>(model) << ", y " << y;
+      EXPECT_EQ(r.cells_off_part, 0) << "model " << static_cast<int>(model) << ", y " << y;
+      EXPECT_EQ(r.cells_on_part_masked, 0) << "model " << static_cast<int>(model) << ", y " << y;
+      EXPECT_EQ(r.no_contact, 0);
+    }
+  }
+}
+
+TEST(Process, ASeamBetweenTwoFacesIsNoEdge) {
+  // Two faces sharing the edge x = 50: the pass across it grids the seam's cells and removes
+  // Hammann's volume, as on one plate.
+  pass::PassSetup s;
+  s.spacing_mm = 0.25;
+  s.two_plates = true;
+  const pass::PassResult r = pass::RunPass(s);
+  const double expected =
+      pass::kCa * pass::kKa * 1.0 * 1000 * s.belt_m_s * s.force_n * 60.0 / s.feed_mm_s;
+  EXPECT_NEAR(r.removed_mm3, expected, 0.01 * expected);
+  EXPECT_EQ(r.cells_on_part_masked, 0);
 }
 
 TEST(Process, DepthRisesWithForceAndBeltSpeedAndFallsWithFeed) {

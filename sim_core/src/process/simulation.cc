@@ -71,6 +71,7 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   height_.assign(cells, 0.0f);
   pressure_.assign(cells, 0.0f);
   removal_.assign(cells, 0.0f);
+  removal_read_.assign(cells, 0.0f);
   mask_.assign(cells, 0);
   gridding_.cell_start.assign(cells + 1, 0);
   gridding_.cursor.reserve(cells);
@@ -95,9 +96,153 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   dirty_.assign(model.size(), 0);
   normal_scratch_.reserve(model.size() + 64);
   normal_stamp_.stamp.assign(model.size(), 0);
+  FindFreeEdges();
 }
 
 ProcessSimulation::~ProcessSimulation() = default;
+
+void ProcessSimulation::FindFreeEdges() {
+  const size_t first = model_.grid_surfel_count, n = model_.size();
+  if (first >= n || spacing_mm_ <= 0) return;
+  // Boundary surfels of any faces (or of one face closing on itself) within 0.75 spacings of
+  // each other, on opposite inward sides (a fold under 60 degrees), form a seam: the surface
+  // runs on. The others are on a free edge: a hole, or the part's rim, or a fold as sharp as a
+  // box's edge, past which the surface does not go on in the contact's plane.
+  const double link_mm = 0.75 * spacing_mm_;
+  auto cell_of = [&](const Eigen::Vector3f& p) {
+    const Eigen::Vector3d c = (p.cast<double>() / link_mm).array().floor();
+    const uint64_t m = (1u << 21) - 1;
+    return (static_cast<uint64_t>(static_cast<int64_t>(c.x())) & m) |
+           ((static_cast<uint64_t>(static_cast<int64_t>(c.y())) & m) << 21) |
+           ((static_cast<uint64_t>(static_cast<int64_t>(c.z())) & m) << 42);
+  };
+  std::vector<std::pair<uint64_t, uint32_t>> cells;
+  cells.reserve(n - first);
+  for (size_t i = first; i < n; ++i) cells.emplace_back(cell_of(model_.p_WB[i]), i);
+  std::sort(cells.begin(), cells.end());
+  free_edge_.assign(n - first, 1);
+  bool any = false;
+  double interval = 0;
+  for (size_t i = first; i < n; ++i) {
+    const Eigen::Vector3f& p = model_.p_WB[i];
+    const Eigen::Vector3f& inward = model_.t_v[i];
+    const Eigen::Vector3d c = (p.cast<double>() / link_mm).array().floor();
+    bool seam = false;
+    for (int dz = -1; dz <= 1 && !seam; ++dz) {
+      for (int dy = -1; dy <= 1 && !seam; ++dy) {
+        for (int dx = -1; dx <= 1 && !seam; ++dx) {
+          const Eigen::Vector3f q =
+              ((c + Eigen::Vector3d(dx + 0.5, dy + 0.5, dz + 0.5)) * link_mm).cast<float>();
+          const uint64_t key = cell_of(q);
+          for (auto at = std::lower_bound(cells.begin(), cells.end(), std::make_pair(key, 0u));
+               at != cells.end() && at->first == key; ++at) {
+            const uint32_t j = at->second;
+            if (j != i && (model_.p_WB[j] - p).norm() <= link_mm &&
+                model_.t_v[j].dot(inward) < -0.5f) {
+              seam = true;
+              break;
+            }
+          }
+        }
+      }
+    }
+    free_edge_[i - first] = !seam;
+    if (seam) continue;
+    any = true;
+    const int32_t next = model_.neighbours[i][1];  // along the boundary
+    if (next >= 0) {
+      interval = std::max(interval, static_cast<double>((model_.p_WB[next] - p).norm()));
+    }
+  }
+  if (!any) {
+    free_edge_.clear();
+    return;
+  }
+  edge_reach_mm_ = gridding_radius_mm_ + 0.5 * std::min(interval, 4 * spacing_mm_);
+  const size_t cells_n = static_cast<size_t>(grid_.nx) * grid_.ny;
+  edge_local_.reserve(4096);
+  edge_d2_.assign(cells_n, INFINITY);
+  edge_inside_.assign(cells_n, 1);
+  edge_cells_.reserve(cells_n);
+}
+
+void ProcessSimulation::MaskBeyondFreeEdges(const Eigen::Matrix3f& R_CW) {
+  const int nx = grid_.nx, ny = grid_.ny;
+  const double reach = edge_reach_mm_, reach2 = reach * reach;
+  for (uint32_t k : edge_local_) {
+    // The inward direction in the contact plane; an edge whose inward direction is along the
+    // contact normal (a wall's rim seen from above) says nothing about the plane.
+    const Eigen::Vector3f in_C = R_CW * model_.t_v[local_[k]];
+    const double in_norm = std::hypot(in_C.x(), in_C.y());
+    if (!(in_norm >= 0.3)) continue;
+    const double ux = in_C.x() / in_norm, uy = in_C.y() / in_norm;
+    const double ex = local_x_[k], ey = local_y_[k];
+    const int i0 =
+        std::max(0, static_cast<int>(std::ceil((ex - reach - grid_.x0_mm) / grid_.dx_mm - 0.5)));
+    const int i1 = std::min(
+        nx - 1, static_cast<int>(std::floor((ex + reach - grid_.x0_mm) / grid_.dx_mm - 0.5)));
+    const int j0 =
+        std::max(0, static_cast<int>(std::ceil((ey - reach - grid_.y0_mm) / grid_.dy_mm - 0.5)));
+    const int j1 = std::min(
+        ny - 1, static_cast<int>(std::floor((ey + reach - grid_.y0_mm) / grid_.dy_mm - 0.5)));
+    for (int j = j0; j <= j1; ++j) {
+      const double cy = grid_.y0_mm + (j + 0.5) * grid_.dy_mm - ey;
+      for (int i = i0; i <= i1; ++i) {
+        const double cx = grid_.x0_mm + (i + 0.5) * grid_.dx_mm - ex;
+        const double d2 = cx * cx + cy * cy;
+        const size_t c = static_cast<size_t>(nx) * j + i;
+        if (d2 > reach2 || !(d2 < edge_d2_[c])) continue;
+        if (!std::isfinite(edge_d2_[c])) edge_cells_.push_back(static_cast<uint32_t>(c));
+        edge_d2_[c] = static_cast<float>(d2);
+        // Inside the part: on the edge's inward side, or on the edge (a thousandth of a cell).
+        edge_inside_[c] = cx * ux + cy * uy >= -1e-3 * std::min(grid_.dx_mm, grid_.dy_mm);
+      }
+    }
+  }
+  for (uint32_t c : edge_cells_) {
+    if (!edge_inside_[c]) {
+      mask_[c] = 0;
+      height_[c] = 0;
+    }
+    edge_d2_[c] = INFINITY;
+    edge_inside_[c] = 1;
+  }
+  edge_cells_.clear();
+}
+
+const float* ProcessSimulation::RemovalForReading() {
+  const int nx = grid_.nx, ny = grid_.ny;
+  // Common case: every cell has data (a face larger than the footprint).
+  if (std::memchr(mask_.data(), 0, mask_.size()) == nullptr) return removal_.data();
+  bool ghosts = false;
+  std::copy(removal_.begin(), removal_.end(), removal_read_.begin());
+  for (int j = 0; j < ny; ++j) {
+    for (int i = 0; i < nx; ++i) {
+      const size_t c = static_cast<size_t>(nx) * j + i;
+      if (mask_[c]) continue;
+      // The mean of the cell's neighbours with data (eight around), where any removes.
+      double sum = 0;
+      int count = 0;
+      bool removes = false;
+      for (int dj = -1; dj <= 1; ++dj) {
+        for (int di = -1; di <= 1; ++di) {
+          const int a = i + di, b = j + dj;
+          if ((di == 0 && dj == 0) || a < 0 || b < 0 || a >= nx || b >= ny) continue;
+          const size_t q = static_cast<size_t>(nx) * b + a;
+          if (!mask_[q]) continue;
+          sum += removal_[q];
+          ++count;
+          removes |= removal_[q] > 0;
+        }
+      }
+      if (removes) {
+        removal_read_[c] = static_cast<float>(sum / count);
+        ghosts = true;
+      }
+    }
+  }
+  return ghosts ? removal_read_.data() : removal_.data();
+}
 
 void ProcessSimulation::GrowLocal(size_t count) {
   // Every candidate is written before the filter decides, so the buffers hold all candidates.
@@ -779,6 +924,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   lp.hz_up = hz_up;
   lp.d_mm = state_.d_mm.data();
   const SurfelIndex::CellOrder cells_in_order = index_.cell_order();
+  const uint32_t grid_count = static_cast<uint32_t>(model_.grid_surfel_count);
+  edge_local_.clear();
   size_t n = 0;
   index_.ForEachCandidateRange(centre_W - half_W, centre_W + half_W, [&](size_t begin, size_t end) {
     // The vector path writes up to 8 lanes past the count.
@@ -786,7 +933,14 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     if (need > local_.size()) GrowLocal(need);  // first steps only
     const LocalBuffers buffers{local_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
                                local_cos_.data()};
+    const size_t n0 = n;
     n = Localise(cells_in_order, begin, end, lp, buffers, n);
+    // A cell's boundary surfels come last (ids ascending; they follow the grid surfels).
+    if (!free_edge_.empty() && cells_in_order.id[end - 1] >= grid_count) {
+      for (size_t k = n; k-- > n0 && local_[k] >= grid_count;) {
+        if (free_edge_[local_[k] - grid_count]) edge_local_.push_back(static_cast<uint32_t>(k));
+      }
+    }
   });
   out.surfels = static_cast<int>(n);
   const SearchBox search{hx, hy, hz, hz_up};
@@ -802,6 +956,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
              {process_.gridding, gridding_radius_mm_, process_.kriging_nugget_mm2,
               process_.kriging_slope_mm},
              gridding_, height_, mask_);
+  if (!edge_local_.empty()) MaskBeyondFreeEdges(R_CW);
   ContactResult cr = cp.force_control
                          ? solver_.SolveForce(height_, mask_, cp.force_n, pressure_)
                          : solver_.SolvePosition(height_, mask_, cp.infeed_mm, pressure_);
@@ -828,9 +983,10 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
       removal_[c] = p > 0 ? static_cast<float>(k * std::pow(p, process_.pressure_exponent)) : 0.0f;
     }
   }
+  const float* const removal_read = RemovalForReading();
   int imin = nx, imax = -1, jmin = ny, jmax = -1;
   for (int jc = 0; jc < ny; ++jc) {
-    const float* row = removal_.data() + static_cast<size_t>(nx) * jc;
+    const float* row = removal_read + static_cast<size_t>(nx) * jc;
     int any = 0;
     for (int ic = 0; ic < nx; ++ic) any |= row[ic] > 0;
     if (!any) continue;
@@ -877,7 +1033,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   scan.hub_z = hub_z;
   scan.coll_c2 = coll_c2;
   scan.coll_c0 = coll_c0;
-  scan.removal = removal_.data();
+  scan.removal = removal_read;
   scan.nx = nx;
   scan.ny = ny;
   RemovalLists lists{removal_candidates_.data(), lowered_mm_.data(), 0, collide_candidates_.data(),

@@ -148,6 +148,14 @@ class ProcessSimulation {
   };
   void CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen::Vector3f& p_WC,
                       const SearchBox& box, double approach_mm, ContactPointResult& out) const;
+  void FindFreeEdges();  // fills free_edge_ and edge_reach_mm_
+  // Masks the cells beyond the part's free edges (nearest free-edge surfel under the wheel:
+  // outside its inward side), which the gridding radius reaches from the points at the edge.
+  void MaskBeyondFreeEdges(const Eigen::Matrix3f& R_CW);
+  // The removal the surfels read: removal_, or removal_read_ with ghost values where masked
+  // cells border removing ones, so that a surfel at the edge of the data reads its neighbours'
+  // removal rather than a share of zero.
+  const float* RemovalForReading();
 
   const WorkpieceModel& model_;
   SurfelState& state_;
@@ -171,6 +179,19 @@ class ProcessSimulation {
   GriddingScratch gridding_;
   std::vector<float> height_, pressure_, removal_;
   std::vector<uint8_t> mask_;
+  // The part's free edges (docs/PROCESS.md, "Gridding"): per boundary surfel (id - the grid
+  // surfel count), 1 if no other face's boundary runs within 0.75 spacings (a seam is no edge);
+  // empty if the part has none. The free-edge surfels under the wheel (positions in local_*),
+  // the nearest free-edge surfel's squared distance and inward side per cell, the cells those
+  // reached, and the removal with ghost values in masked cells beside removing ones (for the
+  // surfels' bilinear read only).
+  std::vector<uint8_t> free_edge_;
+  std::vector<uint32_t> edge_local_;
+  std::vector<float> edge_d2_;
+  std::vector<uint8_t> edge_inside_;
+  std::vector<uint32_t> edge_cells_;
+  std::vector<float> removal_read_;
+  double edge_reach_mm_ = 0;  // the gridding radius plus half the free-edge surfels' interval
   std::vector<int32_t> first_touch_, last_touch_;
   NormalStamps normal_stamp_;
   std::vector<uint32_t> dirty_;  // surfels whose normals are out of date: [0, dirty_count_)
