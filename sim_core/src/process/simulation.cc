@@ -662,10 +662,77 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
   return n;
 }
 
+// GCC 12's AVX-512 headers warn of their own _mm512_undefined_* placeholders once inlined (GCC
+// bug 105593, fixed in 13).
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+// Sixteen at a time (AVX-512): the same operations in the same order, the kept lanes packed by
+// a compress and stored whole (up to 16 lanes past the count; reads up to 15 past `end`).
+__attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
+    const SurfelIndex::CellOrder& c, size_t begin, size_t end, const LocaliseParams& p,
+    const LocalBuffers& out, size_t n) {
+  const __m512 r0 = _mm512_set1_ps(p.r_CW[0]), r1 = _mm512_set1_ps(p.r_CW[1]);
+  const __m512 r2 = _mm512_set1_ps(p.r_CW[2]), r3 = _mm512_set1_ps(p.r_CW[3]);
+  const __m512 r4 = _mm512_set1_ps(p.r_CW[4]), r5 = _mm512_set1_ps(p.r_CW[5]);
+  const __m512 r6 = _mm512_set1_ps(p.r_CW[6]), r7 = _mm512_set1_ps(p.r_CW[7]);
+  const __m512 r8 = _mm512_set1_ps(p.r_CW[8]);
+  const __m512 ox = _mm512_set1_ps(p.p_WC[0]), oy = _mm512_set1_ps(p.p_WC[1]);
+  const __m512 oz = _mm512_set1_ps(p.p_WC[2]);
+  const __m512 zx = _mm512_set1_ps(p.z_C[0]), zy = _mm512_set1_ps(p.z_C[1]);
+  const __m512 zz = _mm512_set1_ps(p.z_C[2]);
+  const __m512 hx = _mm512_set1_ps(p.hx), hy = _mm512_set1_ps(p.hy);
+  const __m512 lo_z = _mm512_set1_ps(-p.hz), hi_z = _mm512_set1_ps(p.hz_up);
+  const __m512 min_cos = _mm512_set1_ps(0.2f), inf = _mm512_set1_ps(INFINITY);
+  for (size_t k = begin; k < end; k += 16) {
+    const __m512i id = _mm512_loadu_si512(c.id + k);
+    const __m512 d = _mm512_i32gather_ps(id, p.d_mm, 4);
+    const __m512 nx = _mm512_loadu_ps(c.n_x + k), ny = _mm512_loadu_ps(c.n_y + k);
+    const __m512 nz = _mm512_loadu_ps(c.n_z + k);
+    const __m512 vx =
+        _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(c.p_x + k), _mm512_mul_ps(d, nx)), ox);
+    const __m512 vy =
+        _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(c.p_y + k), _mm512_mul_ps(d, ny)), oy);
+    const __m512 vz =
+        _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(c.p_z + k), _mm512_mul_ps(d, nz)), oz);
+    const __m512 qx = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r0, vx), _mm512_mul_ps(r1, vy)),
+                                    _mm512_mul_ps(r2, vz));
+    const __m512 qy = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r3, vx), _mm512_mul_ps(r4, vy)),
+                                    _mm512_mul_ps(r5, vz));
+    const __m512 qz = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r6, vx), _mm512_mul_ps(r7, vy)),
+                                    _mm512_mul_ps(r8, vz));
+    const __m512 cosine = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(nx, zx), _mm512_mul_ps(ny, zy)),
+                                        _mm512_mul_ps(nz, zz));
+    const size_t left = end - k;
+    __mmask16 keep = left >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << left) - 1);
+    keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(d), inf, _CMP_LT_OQ);  // finite
+    keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(qx), hx, _CMP_NGT_UQ);
+    keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(qy), hy, _CMP_NGT_UQ);
+    keep &= _mm512_cmp_ps_mask(qz, lo_z, _CMP_NLT_UQ);
+    keep &= _mm512_cmp_ps_mask(qz, hi_z, _CMP_NGT_UQ);
+    keep &= _mm512_cmp_ps_mask(cosine, min_cos, _CMP_NLT_UQ);
+    _mm512_storeu_si512(out.id + n, _mm512_maskz_compress_epi32(keep, id));
+    _mm512_storeu_ps(out.x + n, _mm512_maskz_compress_ps(keep, qx));
+    _mm512_storeu_ps(out.y + n, _mm512_maskz_compress_ps(keep, qy));
+    _mm512_storeu_ps(out.z + n, _mm512_maskz_compress_ps(keep, qz));
+    _mm512_storeu_ps(out.cosine + n, _mm512_maskz_compress_ps(keep, cosine));
+    n += static_cast<size_t>(__builtin_popcount(keep));
+  }
+  return n;
+}
+
+#pragma GCC diagnostic pop
+
 size_t Localise(const SurfelIndex::CellOrder& c, size_t begin, size_t end, const LocaliseParams& p,
                 const LocalBuffers& out, size_t n) {
-  const bool avx2 = VectorIsaInUse() >= VectorIsa::kAvx2;
-  return avx2 ? LocaliseAvx2(c, begin, end, p, out, n) : LocaliseScalar(c, begin, end, p, out, n);
+  switch (VectorIsaInUse()) {
+    case VectorIsa::kAvx512:
+      return LocaliseAvx512(c, begin, end, p, out, n);
+    case VectorIsa::kAvx2:
+      return LocaliseAvx2(c, begin, end, p, out, n);
+    case VectorIsa::kBaseline:
+      break;
+  }
+  return LocaliseScalar(c, begin, end, p, out, n);
 }
 
 // --- Removal ----------------------------------------------------------------------------
@@ -846,15 +913,102 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
   }
 }
 
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593, as above
+// Sixteen at a time (AVX-512): the same operations in the same order, packed by compresses.
+// Reads up to 15 lanes past n.
+__attribute__((target("avx512f,avx512dq,avx512vl"))) void ScanRemovalAvx512(
+    const float* xs, const float* ys, const float* zs, const float* cs, size_t n,
+    const RemovalScan& f, RemovalLists& out) {
+  const __m512 box_x_lo = _mm512_set1_ps(f.box_x_lo), box_x_hi = _mm512_set1_ps(f.box_x_hi);
+  const __m512 box_y_lo = _mm512_set1_ps(f.box_y_lo), box_y_hi = _mm512_set1_ps(f.box_y_hi);
+  const __m512 x0 = _mm512_set1_ps(f.x0), y0 = _mm512_set1_ps(f.y0);
+  const __m512 inv_dx = _mm512_set1_ps(f.inv_dx), inv_dy = _mm512_set1_ps(f.inv_dy);
+  const __m512 half = _mm512_set1_ps(0.5f), one = _mm512_set1_ps(1.0f);
+  const __m512 in_lo = _mm512_set1_ps(-0.499f), on_lo = _mm512_set1_ps(-0.5f);
+  const __m512 in_u = _mm512_set1_ps(f.inside_u_max), in_v = _mm512_set1_ps(f.inside_v_max);
+  const __m512 u_max = _mm512_set1_ps(f.u_max), v_max = _mm512_set1_ps(f.v_max);
+  const __m512 hub_z = _mm512_set1_ps(f.hub_z), c2 = _mm512_set1_ps(f.coll_c2);
+  const __m512 c0 = _mm512_set1_ps(f.coll_c0), min_cos = _mm512_set1_ps(0.2f);
+  const __m512 zero = _mm512_setzero_ps();
+  const __m512i izero = _mm512_setzero_si512(), ione = _mm512_set1_epi32(1);
+  const __m512i last_i = _mm512_set1_epi32(f.nx - 1), last_j = _mm512_set1_epi32(f.ny - 1);
+  const __m512i row = _mm512_set1_epi32(f.nx);
+  const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  for (size_t s = 0; s < n; s += 16) {
+    const __m512 qx = _mm512_loadu_ps(xs + s), qy = _mm512_loadu_ps(ys + s);
+    const __m512 qz = _mm512_loadu_ps(zs + s);
+    const size_t left = n - s;
+    const __mmask16 valid =
+        left >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << left) - 1);
+    const __mmask16 in_box = _mm512_cmp_ps_mask(qx, box_x_lo, _CMP_GE_OQ) &
+                             _mm512_cmp_ps_mask(qx, box_x_hi, _CMP_LE_OQ) &
+                             _mm512_cmp_ps_mask(qy, box_y_lo, _CMP_GE_OQ) &
+                             _mm512_cmp_ps_mask(qy, box_y_hi, _CMP_LE_OQ);
+    const __m512 u = _mm512_sub_ps(_mm512_mul_ps(_mm512_sub_ps(qx, x0), inv_dx), half);
+    const __m512 v = _mm512_sub_ps(_mm512_mul_ps(_mm512_sub_ps(qy, y0), inv_dy), half);
+    const __mmask16 inside =
+        _mm512_cmp_ps_mask(u, in_lo, _CMP_GE_OQ) & _mm512_cmp_ps_mask(v, in_lo, _CMP_GE_OQ) &
+        _mm512_cmp_ps_mask(u, in_u, _CMP_LE_OQ) & _mm512_cmp_ps_mask(v, in_v, _CMP_LE_OQ);
+    const __m512 parabola = _mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(qx, qx), c2), c0);
+    const __mmask16 may =
+        valid & (_mm512_cmp_ps_mask(qz, hub_z, _CMP_GT_OQ) |
+                 (static_cast<__mmask16>(~inside) & _mm512_cmp_ps_mask(qz, parabola, _CMP_GT_OQ)));
+    const __mmask16 on_grid =
+        _mm512_cmp_ps_mask(u, on_lo, _CMP_GE_OQ) & _mm512_cmp_ps_mask(v, on_lo, _CMP_GE_OQ) &
+        _mm512_cmp_ps_mask(u, u_max, _CMP_LE_OQ) & _mm512_cmp_ps_mask(v, v_max, _CMP_LE_OQ);
+    const __mmask16 sel = in_box & on_grid & valid;
+    if ((may | sel) == 0) continue;  // the common case away from the contact
+    for (unsigned m = may; m != 0; m &= m - 1) {
+      out.collide[out.n_collide++] = static_cast<uint32_t>(s) + __builtin_ctz(m);
+    }
+    if (sel == 0) continue;
+    // floor: truncation, minus one where negative (u, v >= -0.5 on the grid).
+    __m512i i0 = _mm512_cvttps_epi32(u), j0 = _mm512_cvttps_epi32(v);
+    i0 = _mm512_mask_sub_epi32(i0, _mm512_cmp_ps_mask(u, zero, _CMP_LT_OQ), i0, ione);
+    j0 = _mm512_mask_sub_epi32(j0, _mm512_cmp_ps_mask(v, zero, _CMP_LT_OQ), j0, ione);
+    const __m512 fu = _mm512_sub_ps(u, _mm512_cvtepi32_ps(i0));
+    const __m512 fv = _mm512_sub_ps(v, _mm512_cvtepi32_ps(j0));
+    const __m512i ia = _mm512_max_epi32(i0, izero);
+    const __m512i ib = _mm512_min_epi32(_mm512_add_epi32(i0, ione), last_i);
+    const __m512i ja = _mm512_mullo_epi32(_mm512_max_epi32(j0, izero), row);
+    const __m512i jb =
+        _mm512_mullo_epi32(_mm512_min_epi32(_mm512_add_epi32(j0, ione), last_j), row);
+    // Lanes off the grid or out of the box read nothing and are dropped.
+    const __m512 r00 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ia, ja), f.removal, 4);
+    const __m512 r10 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ib, ja), f.removal, 4);
+    const __m512 r01 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ia, jb), f.removal, 4);
+    const __m512 r11 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ib, jb), f.removal, 4);
+    const __m512 gu = _mm512_sub_ps(one, fu), gv = _mm512_sub_ps(one, fv);
+    __m512 dh = _mm512_mul_ps(_mm512_mul_ps(gu, gv), r00);
+    dh = _mm512_add_ps(dh, _mm512_mul_ps(_mm512_mul_ps(fu, gv), r10));
+    dh = _mm512_add_ps(dh, _mm512_mul_ps(_mm512_mul_ps(gu, fv), r01));
+    dh = _mm512_add_ps(dh, _mm512_mul_ps(_mm512_mul_ps(fu, fv), r11));
+    const __mmask16 low = sel & _mm512_cmp_ps_mask(dh, zero, _CMP_GT_OQ);
+    if (low == 0) continue;
+    // max(cos, 0.2) as std::max(0.2f, cos) has it: cos where cos > 0.2, else 0.2 (also NaN).
+    const __m512 dd = _mm512_div_ps(dh, _mm512_max_ps(_mm512_loadu_ps(cs + s), min_cos));
+    const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(s)), lane);
+    _mm512_storeu_si512(out.lowered + out.n_lowered, _mm512_maskz_compress_epi32(low, pos));
+    _mm512_storeu_ps(out.lowered_mm + out.n_lowered, _mm512_maskz_compress_ps(low, dd));
+    out.n_lowered += static_cast<size_t>(__builtin_popcount(low));
+  }
+}
+
+#pragma GCC diagnostic pop
+
 void ScanRemoval(const float* xs, const float* ys, const float* zs, const float* cs, size_t n,
                  const RemovalScan& f, RemovalLists& out) {
-  const bool avx2 = VectorIsaInUse() >= VectorIsa::kAvx2;
   out.n_lowered = out.n_collide = 0;
-  if (avx2) {
-    ScanRemovalAvx2(xs, ys, zs, cs, n, f, out);
-  } else {
-    ScanRemovalScalar(xs, ys, zs, cs, n, f, out);
+  switch (VectorIsaInUse()) {
+    case VectorIsa::kAvx512:
+      return ScanRemovalAvx512(xs, ys, zs, cs, n, f, out);
+    case VectorIsa::kAvx2:
+      return ScanRemovalAvx2(xs, ys, zs, cs, n, f, out);
+    case VectorIsa::kBaseline:
+      break;
   }
+  ScanRemovalScalar(xs, ys, zs, cs, n, f, out);
 }
 
 }  // namespace
@@ -928,8 +1082,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   edge_local_.clear();
   size_t n = 0;
   index_.ForEachCandidateRange(centre_W - half_W, centre_W + half_W, [&](size_t begin, size_t end) {
-    // The vector path writes up to 8 lanes past the count.
-    const size_t need = n + (end - begin) + 8;
+    // The vector paths write up to 16 lanes past the count (and the scan reads that far).
+    const size_t need = n + (end - begin) + 16;
     if (need > local_.size()) GrowLocal(need);  // first steps only
     const LocalBuffers buffers{local_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
                                local_cos_.data()};
@@ -1091,14 +1245,19 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   uint8_t* dirty_flag = dirty_flag_.data();
   uint32_t* dirty = dirty_.data();
   size_t dirty_count = dirty_count_;
+  const float* d_build = index_.d_build();
+  // The volume in four running sums (one would be a chain of dependent adds through every
+  // lowered surfel), added in a fixed order below; the largest move since the index's build.
+  double volume[4] = {0, 0, 0, 0};
+  double moved = 0;
   for (size_t c = 0; c < lists.n_lowered; ++c) {
     const float dd = lists.lowered_mm[c];
     if (!(dd > 0)) continue;  // off the grid after all (above)
     const uint32_t i = lid[lists.lowered[c]];
     const float d_new = d_state[i] - dd;
     d_state[i] = d_new;
-    removed += static_cast<double>(dd) * area[i];
-    index_.NoteMove(i, d_new);
+    volume[c & 3] += static_cast<double>(dd) * area[i];
+    moved = std::max(moved, static_cast<double>(d_build[i]) - d_new);
     if (first_touch[i] < 0) first_touch[i] = index;
     last_touch[i] = index;
     // Displaced normals are not needed inside a step (it works with the design normals); the
@@ -1109,6 +1268,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     dirty_flag[i] = 1;
   }
   dirty_count_ = dirty_count;
+  removed = (volume[0] + volume[1]) + (volume[2] + volume[3]);
+  index_.NoteLargestMove(moved);
   CheckWheelBody(R_CW, p_WC, search, cr.approach_mm, out);
   out.removed_mm3 = removed;
   removed_mm3_ += removed;

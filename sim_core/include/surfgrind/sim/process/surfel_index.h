@@ -39,9 +39,14 @@ class SurfelIndex {
   // Call after surfel i was lowered to d_mm: the index keeps the largest move of any surfel
   // since it was built (grinding removes tenths of a millimetre, so this stays small).
   void NoteMove(uint32_t i, float d_mm) {
-    const double moved = static_cast<double>(d_build_[i]) - d_mm;
-    if (moved > moved_mm_) moved_mm_ = moved;
+    NoteLargestMove(static_cast<double>(d_build_[i]) - d_mm);
   }
+  // The same for many surfels at once: the largest d_build()[i] - d of those lowered.
+  void NoteLargestMove(double moved_mm) {
+    if (moved_mm > moved_mm_) moved_mm_ = moved_mm;
+  }
+  // Each surfel's displacement when the index was last built, by id (valid until Refresh).
+  const float* d_build() const { return d_build_.data(); }
   // Rebuilds if a surfel moved more than half a cell since the last build. Allocates nothing.
   void Refresh(const SurfelState& state);
 
@@ -54,7 +59,7 @@ class SurfelIndex {
   // The surfels in cell order: position k holds surfel id[k], its base point p_WB (mm) and its
   // unit design normal n_W. Valid until the next rebuild (Refresh). kCellOrderPad positions
   // past the last surfel hold id 0 and zeros (vector lanes may read them, never use them).
-  static constexpr size_t kCellOrderPad = 8;
+  static constexpr size_t kCellOrderPad = 16;
   struct CellOrder {
     const uint32_t* id;
     const float *p_x, *p_y, *p_z;
