@@ -344,6 +344,43 @@ struct PassSetup {
   ContactModel model = ContactModel::kWinkler;
   double y_mm = 25;         // the pass line; near 0 or 50 the face hangs over the plate's edge
   bool two_plates = false;  // two 50 x 50 mm faces sharing the edge x = 50, not one plate
+  double hole_mm = 0;       // > 0: the plate has a round hole of this radius at (50, 25)
+};
+
+// The 100 x 50 mm plate with a round hole of radius r at (50, 25), trimmed (exact Contains).
+class HoledPlate final : public SurfacePatch {
+ public:
+  explicit HoledPlate(double r) : r_(r) {}
+  ParamBox Domain() const override { return {0, 100, 0, 50}; }
+  void Evaluate(std::span<const Eigen::Vector2d> uv, std::span<SurfaceFrame> out) const override {
+    for (size_t k = 0; k < uv.size(); ++k) {
+      out[k].p = {uv[k].x(), uv[k].y(), 0};
+      out[k].du = {1, 0, 0};
+      out[k].dv = {0, 1, 0};
+      out[k].n = {0, 0, 1};
+    }
+  }
+  bool IsTrimmed() const override { return true; }
+  bool Contains(double u, double v) const override {
+    return (u - 50) * (u - 50) + (v - 25) * (v - 25) >= r_ * r_;
+  }
+  std::vector<std::vector<Eigen::Vector2d>> BoundaryPolylines(double step) const override {
+    std::vector<std::vector<Eigen::Vector2d>> lines;
+    const Eigen::Vector2d c[5] = {{0, 0}, {100, 0}, {100, 50}, {0, 50}, {0, 0}};
+    for (int k = 0; k < 4; ++k) lines.push_back({c[k], c[k + 1]});
+    const int n = static_cast<int>(std::ceil(2 * M_PI * r_ / step));
+    std::vector<Eigen::Vector2d> hole;
+    for (int k = 0; k <= n; ++k) {
+      const double a = -2 * M_PI * k / n;
+      hole.emplace_back(50 + r_ * std::cos(a), 25 + r_ * std::sin(a));
+    }
+    lines.push_back(hole);
+    return lines;
+  }
+  std::string Name() const override { return "holed plate"; }
+
+ private:
+  double r_;
 };
 
 struct PassResult {
@@ -354,11 +391,19 @@ struct PassResult {
   // At the middle point: unmasked cells whose centre lies off the part (y < 0 or y > 50), and
   // masked cells whose centre lies on it more than a cell from its edges.
   int cells_off_part = 0, cells_on_part_masked = 0;
+  int cells_in_hole_edge_band = 0;  // masked cells on the part more than a cell from the hole
 };
 
 const double kCa = 2.5e-5, kKa = 1.0;
 
 std::shared_ptr<const WorkpieceModel> PassModel(const PassSetup& s) {
+  if (s.hole_mm > 0) {
+    const HoledPlate plate(s.hole_mm);
+    const SurfacePatch* p = &plate;
+    StockSpec stock;
+    stock.uniform_allowance_mm = 0.2;
+    return BuildWorkpieceModel(std::span(&p, 1), {s.spacing_mm, s.spacing_mm / 2}, stock);
+  }
   if (!s.two_plates) return Build(testing::Plate(), s.spacing_mm, 0.2);
   NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
   for (auto& cp : right.control_points) cp.x() += 50;
@@ -405,7 +450,11 @@ PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
           // The contact frame is the workpiece frame moved to the contact point here.
           const double y = points[k].p_WC.y() + g.y0_mm + (j + 0.5) * g.dy_mm;
           const bool mask = t.mask[static_cast<size_t>(g.nx) * j + i] != 0;
-          r.cells_off_part += mask && (y < 0 || y > 50);
+          const double x = points[k].p_WC.x() + g.x0_mm + (i + 0.5) * g.dx_mm;
+          const bool in_hole = std::hypot(x - 50, y - 25) < s.hole_mm;
+          r.cells_off_part += mask && (y < 0 || y > 50 || in_hole);
+          r.cells_in_hole_edge_band +=
+              !mask && s.hole_mm > 0 && std::hypot(x - 50, y - 25) > s.hole_mm + g.dy_mm;
           r.cells_on_part_masked += !mask && y > g.dy_mm && y < 50 - g.dy_mm;
         }
       }
@@ -486,6 +535,25 @@ TEST(Process, AFaceOverTheEdgeRemovesHammannsVolumeAndGridsNothingBeyondIt) {
       EXPECT_EQ(r.cells_on_part_masked, 0) << "model " << static_cast<int>(model) << ", y " << y;
       EXPECT_EQ(r.no_contact, 0);
     }
+  }
+}
+
+TEST(Process, APassOverAHoleRemovesHammannsVolumeAndGridsNothingInIt) {
+  // The plate with a hole of radius 6 mm in the pass's path: the material around it carries the
+  // force, and the cells over the hole hold no material (at the middle point the wheel's centre
+  // is over the hole's centre).
+  for (ContactModel model : {ContactModel::kWinkler, ContactModel::kElasticLayer}) {
+    pass::PassSetup s;
+    s.model = model;
+    s.spacing_mm = 0.25;
+    s.hole_mm = 6;
+    const pass::PassResult r = pass::RunPass(s);
+    const double expected =
+        pass::kCa * pass::kKa * 1.0 * 1000 * s.belt_m_s * s.force_n * 60.0 / s.feed_mm_s;
+    EXPECT_NEAR(r.removed_mm3, expected, 0.02 * expected) << "model " << static_cast<int>(model);
+    EXPECT_EQ(r.cells_off_part, 0) << "model " << static_cast<int>(model);
+    EXPECT_EQ(r.cells_in_hole_edge_band, 0) << "model " << static_cast<int>(model);
+    EXPECT_EQ(r.no_contact, 0);
   }
 }
 
