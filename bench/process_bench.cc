@@ -67,12 +67,10 @@ std::vector<ContactPoint> Program(double side, size_t count) {
   return points;
 }
 
-void BM_ContactStep(benchmark::State& state) {
-  const ContactModel model = static_cast<ContactModel>(state.range(0));
-  const Plate& plate = PlateOf(state.range(1));
+// Steps the 4,000-point program over the plate, round and round, one step per iteration.
+void StepTheProgram(benchmark::State& state, const Plate& plate, ContactModel model) {
   SurfelState s = MakeSurfelState(*plate.model);
-  ProcessSpec process;
-  ProcessSimulation sim(*plate.model, s, Wheel(model), process);
+  ProcessSimulation sim(*plate.model, s, Wheel(model), ProcessSpec{});
   const auto points = Program(plate.width_mm, 4000);
   size_t k = 0;
   for (auto _ : state) {
@@ -84,6 +82,10 @@ void BM_ContactStep(benchmark::State& state) {
   state.SetItemsProcessed(static_cast<int64_t>(k));
   state.counters["surfels"] = static_cast<double>(plate.model->size());
   state.counters["rebuilds"] = sim.index().rebuilds();
+}
+
+void BM_ContactStep(benchmark::State& state) {
+  StepTheProgram(state, PlateOf(state.range(1)), static_cast<ContactModel>(state.range(0)));
 }
 BENCHMARK(BM_ContactStep)
     ->ArgNames({"model", "kilosurfels"})
@@ -127,17 +129,7 @@ void BM_ContactStepIsa(benchmark::State& state) {
   state.SetLabel(VectorIsaInUse() == VectorIsa::kAvx512 ? "avx512"
                  : VectorIsaInUse() == VectorIsa::kAvx2 ? "avx2"
                                                         : "baseline");
-  const Plate& plate = PlateOf(1000);
-  SurfelState s = MakeSurfelState(*plate.model);
-  ProcessSimulation sim(*plate.model, s, Wheel(ContactModel::kWinkler), ProcessSpec{});
-  const auto points = Program(plate.width_mm, 4000);
-  size_t k = 0;
-  for (auto _ : state) {
-    benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
-    ++k;
-    if (k % points.size() == 0) sim.FlushNormals();
-  }
-  state.SetItemsProcessed(static_cast<int64_t>(k));
+  StepTheProgram(state, PlateOf(1000), ContactModel::kWinkler);
   LimitVectorIsa(before);
 }
 BENCHMARK(BM_ContactStepIsa)

@@ -353,12 +353,7 @@ class HoledPlate final : public SurfacePatch {
   explicit HoledPlate(double r) : r_(r) {}
   ParamBox Domain() const override { return {0, 100, 0, 50}; }
   void Evaluate(std::span<const Eigen::Vector2d> uv, std::span<SurfaceFrame> out) const override {
-    for (size_t k = 0; k < uv.size(); ++k) {
-      out[k].p = {uv[k].x(), uv[k].y(), 0};
-      out[k].du = {1, 0, 0};
-      out[k].dv = {0, 1, 0};
-      out[k].n = {0, 0, 1};
-    }
+    testing::EvaluateXyPlane(uv, out);
   }
   bool IsTrimmed() const override { return true; }
   bool Contains(double u, double v) const override {

@@ -5,12 +5,23 @@
 #include <Eigen/Geometry>
 #include <cmath>
 #include <map>
+#include <span>
 #include <vector>
 
 #include "surfgrind/sim/geometry/nurbs.h"
 #include "surfgrind/sim/mesh/triangle_mesh.h"
 
 namespace surfgrind::sim::testing {
+
+// The plane z = 0 parametrised by (u, v) = (x, y): the frames of the test-only trimmed patches.
+inline void EvaluateXyPlane(std::span<const Eigen::Vector2d> uv, std::span<SurfaceFrame> out) {
+  for (size_t k = 0; k < uv.size(); ++k) {
+    out[k].p = {uv[k].x(), uv[k].y(), 0};
+    out[k].du = {1, 0, 0};
+    out[k].dv = {0, 1, 0};
+    out[k].n = {0, 0, 1};
+  }
+}
 
 inline NurbsSurface Plate(double lx = 100, double ly = 50, double z = 0) {
   NurbsSurface s;

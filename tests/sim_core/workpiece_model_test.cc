@@ -300,12 +300,7 @@ class DiscPatch final : public SurfacePatch {
  public:
   ParamBox Domain() const override { return {-10, 10, -10, 10}; }
   void Evaluate(std::span<const Eigen::Vector2d> uv, std::span<SurfaceFrame> out) const override {
-    for (size_t k = 0; k < uv.size(); ++k) {
-      out[k].p = {uv[k].x(), uv[k].y(), 0};
-      out[k].du = {1, 0, 0};
-      out[k].dv = {0, 1, 0};
-      out[k].n = {0, 0, 1};
-    }
+    testing::EvaluateXyPlane(uv, out);
   }
   bool IsTrimmed() const override { return true; }
   bool Contains(double u, double v) const override { return u * u + v * v <= 100.0; }
