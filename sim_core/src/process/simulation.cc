@@ -122,7 +122,6 @@ void ProcessSimulation::FindFreeEdges() {
   std::sort(cells.begin(), cells.end());
   free_edge_.assign(n - first, 1);
   bool any = false;
-  double interval = 0;
   for (size_t i = first; i < n; ++i) {
     const Eigen::Vector3f& p = model_.p_WB[i];
     const Eigen::Vector3f& inward = model_.t_v[i];
@@ -147,18 +146,16 @@ void ProcessSimulation::FindFreeEdges() {
       }
     }
     free_edge_[i - first] = !seam;
-    if (seam) continue;
-    any = true;
-    const int32_t next = model_.neighbours[i][1];  // along the boundary
-    if (next >= 0) {
-      interval = std::max(interval, static_cast<double>((model_.p_WB[next] - p).norm()));
-    }
+    any |= !seam;
   }
   if (!any) {
     free_edge_.clear();
     return;
   }
-  edge_reach_mm_ = gridding_radius_mm_ + 0.5 * std::min(interval, 4 * spacing_mm_);
+  // A cell the radius reaches from a point at the edge lies within the radius of the edge line,
+  // and so within the radius plus half their interval of a free-edge surfel; boundary points
+  // that fall on a grid sample are not inserted, so that interval can be up to a spacing.
+  edge_reach_mm_ = gridding_radius_mm_ + spacing_mm_;
   const size_t cells_n = static_cast<size_t>(grid_.nx) * grid_.ny;
   edge_local_.reserve(4096);
   edge_d2_.assign(cells_n, INFINITY);

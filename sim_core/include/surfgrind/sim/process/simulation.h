@@ -191,7 +191,7 @@ class ProcessSimulation {
   std::vector<uint8_t> edge_inside_;
   std::vector<uint32_t> edge_cells_;
   std::vector<float> removal_read_;
-  double edge_reach_mm_ = 0;  // the gridding radius plus half the free-edge surfels' interval
+  double edge_reach_mm_ = 0;  // how far from a free-edge surfel cells are tested: radius + h
   std::vector<int32_t> first_touch_, last_touch_;
   NormalStamps normal_stamp_;
   std::vector<uint32_t> dirty_;  // surfels whose normals are out of date: [0, dirty_count_)
