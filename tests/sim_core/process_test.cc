@@ -345,6 +345,7 @@ struct PassSetup {
   double y_mm = 25;         // the pass line; near 0 or 50 the face hangs over the plate's edge
   bool two_plates = false;  // two 50 x 50 mm faces sharing the edge x = 50, not one plate
   double hole_mm = 0;       // > 0: the plate has a round hole of this radius at (50, 25)
+  double boundary_interval_mm = 0;  // 0: half the spacing
 };
 
 // The 100 x 50 mm plate with a round hole of radius r at (50, 25), trimmed (exact Contains).
@@ -399,7 +400,14 @@ std::shared_ptr<const WorkpieceModel> PassModel(const PassSetup& s) {
     stock.uniform_allowance_mm = 0.2;
     return BuildWorkpieceModel(std::span(&p, 1), {s.spacing_mm, s.spacing_mm / 2}, stock);
   }
-  if (!s.two_plates) return Build(testing::Plate(), s.spacing_mm, 0.2);
+  if (!s.two_plates) {
+    const NurbsPatch patch(testing::Plate(), "patches[0]");
+    const SurfacePatch* p = &patch;
+    StockSpec stock;
+    stock.uniform_allowance_mm = 0.2;
+    const double e = s.boundary_interval_mm > 0 ? s.boundary_interval_mm : s.spacing_mm / 2;
+    return BuildWorkpieceModel(std::span(&p, 1), {s.spacing_mm, e}, stock);
+  }
   NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
   for (auto& cp : right.control_points) cp.x() += 50;
   const NurbsPatch a(left, "patches[0]"), b(right, "patches[1]");
@@ -531,6 +539,18 @@ TEST(Process, AFaceOverTheEdgeRemovesHammannsVolumeAndGridsNothingBeyondIt) {
       EXPECT_EQ(r.no_contact, 0);
     }
   }
+  // With boundary points a spacing apart, all of them fall on grid samples and none is
+  // inserted: the grid surfels along the plate's edge are its edge.
+  pass::PassSetup s;
+  s.spacing_mm = 0.25;
+  s.boundary_interval_mm = 0.25;
+  s.y_mm = 0;
+  const pass::PassResult r = pass::RunPass(s);
+  const double expected =
+      pass::kCa * pass::kKa * 1.0 * 1000 * s.belt_m_s * s.force_n * 60.0 / s.feed_mm_s;
+  EXPECT_NEAR(r.removed_mm3, expected, 0.02 * expected);
+  EXPECT_EQ(r.cells_off_part, 0);
+  EXPECT_EQ(r.cells_on_part_masked, 0);
 }
 
 TEST(Process, APassOverAHoleRemovesHammannsVolumeAndGridsNothingInIt) {

@@ -102,42 +102,71 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
 ProcessSimulation::~ProcessSimulation() = default;
 
 void ProcessSimulation::FindFreeEdges() {
-  const size_t first = model_.grid_surfel_count, n = model_.size();
-  if (first >= n || spacing_mm_ <= 0) return;
-  // Boundary surfels of any faces (or of one face closing on itself) within 0.75 spacings of
-  // each other, on opposite inward sides (a fold under 60 degrees), form a seam: the surface
-  // runs on. The others are on a free edge: a hole, or the part's rim, or a fold as sharp as a
-  // box's edge, past which the surface does not go on in the contact's plane.
+  if (!(spacing_mm_ > 0)) return;
+  // The edge points: every boundary surfel, with its inward tangent; and the grid surfels along
+  // the edges of an untrimmed face's (u, v) domain, which lie on its edge (a boundary point that
+  // falls on a grid sample is not inserted: with an interval of a spacing, a straight edge along
+  // the grid has no boundary surfels at all). In runs along each edge, for the chunks below.
+  std::vector<uint32_t> ids;
+  std::vector<Eigen::Vector3f> inward;
+  for (size_t i = model_.grid_surfel_count; i < model_.size(); ++i) {
+    ids.push_back(static_cast<uint32_t>(i));
+    inward.push_back(model_.t_v[i]);
+  }
+  for (const PatchInfo& patch : model_.patches) {
+    const int nu = patch.grid_nu, nv = patch.grid_nv;
+    if (nu < 2 || nv < 2 || static_cast<size_t>(patch.grid_count) != static_cast<size_t>(nu) * nv) {
+      continue;  // trimmed, or poles merged: its boundary surfels are its edges
+    }
+    auto add_run = [&](int i0, int j0, int di, int dj, int count, float su, float sv) {
+      for (int k = 0; k < count; ++k) {
+        const uint32_t g =
+            patch.grid_first + static_cast<uint32_t>((i0 + k * di) + nu * (j0 + k * dj));
+        const Eigen::Vector3f in = su * model_.t_u[g] + sv * model_.t_v[g];
+        if (!(in.squaredNorm() > 0.25f)) continue;
+        ids.push_back(g);
+        inward.push_back(in.normalized());
+      }
+    };
+    add_run(0, 0, 1, 0, nu, 0, 1);        // v = v0: inward +v
+    add_run(0, nv - 1, 1, 0, nu, 0, -1);  // v = v1: inward -v
+    add_run(0, 0, 0, 1, nv, 1, 0);        // u = u0: inward +u
+    add_run(nu - 1, 0, 0, 1, nv, -1, 0);  // u = u1: inward -u
+  }
+  if (ids.empty()) return;
+  // Edge points of any faces (or of one face closing on itself) within 0.75 spacings of each
+  // other, on opposite inward sides (a fold under 60 degrees), form a seam: the surface runs on.
+  // The others are on a free edge: a hole, or the part's rim, or a fold as sharp as a box's
+  // edge, past which the surface does not go on in the contact's plane.
   const double link_mm = 0.75 * spacing_mm_;
-  auto cell_of = [&](const Eigen::Vector3f& p) {
-    const Eigen::Vector3d c = (p.cast<double>() / link_mm).array().floor();
+  auto cell_of = [&](const Eigen::Vector3d& c) {
     const uint64_t m = (1u << 21) - 1;
     return (static_cast<uint64_t>(static_cast<int64_t>(c.x())) & m) |
            ((static_cast<uint64_t>(static_cast<int64_t>(c.y())) & m) << 21) |
            ((static_cast<uint64_t>(static_cast<int64_t>(c.z())) & m) << 42);
   };
-  std::vector<std::pair<uint64_t, uint32_t>> cells;
-  cells.reserve(n - first);
-  for (size_t i = first; i < n; ++i) cells.emplace_back(cell_of(model_.p_WB[i]), i);
+  auto cell_index = [&](const Eigen::Vector3f& p) {
+    return Eigen::Vector3d((p.cast<double>() / link_mm).array().floor());
+  };
+  std::vector<std::pair<uint64_t, uint32_t>> cells;  // (cell key, edge point), sorted
+  cells.reserve(ids.size());
+  for (size_t e = 0; e < ids.size(); ++e) {
+    cells.emplace_back(cell_of(cell_index(model_.p_WB[ids[e]])), static_cast<uint32_t>(e));
+  }
   std::sort(cells.begin(), cells.end());
-  free_edge_.assign(n - first, 1);
-  bool any = false;
-  for (size_t i = first; i < n; ++i) {
-    const Eigen::Vector3f& p = model_.p_WB[i];
-    const Eigen::Vector3f& inward = model_.t_v[i];
-    const Eigen::Vector3d c = (p.cast<double>() / link_mm).array().floor();
+  for (size_t e = 0; e < ids.size(); ++e) {
+    const Eigen::Vector3f& p = model_.p_WB[ids[e]];
+    const Eigen::Vector3d c = cell_index(p);
     bool seam = false;
     for (int dz = -1; dz <= 1 && !seam; ++dz) {
       for (int dy = -1; dy <= 1 && !seam; ++dy) {
         for (int dx = -1; dx <= 1 && !seam; ++dx) {
-          const Eigen::Vector3f q =
-              ((c + Eigen::Vector3d(dx + 0.5, dy + 0.5, dz + 0.5)) * link_mm).cast<float>();
-          const uint64_t key = cell_of(q);
+          const uint64_t key = cell_of(c + Eigen::Vector3d(dx, dy, dz));
           for (auto at = std::lower_bound(cells.begin(), cells.end(), std::make_pair(key, 0u));
                at != cells.end() && at->first == key; ++at) {
-            const uint32_t j = at->second;
-            if (j != i && (model_.p_WB[j] - p).norm() <= link_mm &&
-                model_.t_v[j].dot(inward) < -0.5f) {
+            const uint32_t f = at->second;
+            if (f != e && (model_.p_WB[ids[f]] - p).norm() <= link_mm &&
+                inward[f].dot(inward[e]) < -0.5f) {
               seam = true;
               break;
             }
@@ -145,35 +174,84 @@ void ProcessSimulation::FindFreeEdges() {
         }
       }
     }
-    free_edge_[i - first] = !seam;
-    any |= !seam;
+    if (seam) continue;
+    edge_id_.push_back(ids[e]);
+    edge_inward_.push_back(inward[e]);
   }
-  if (!any) {
-    free_edge_.clear();
-    return;
+  if (edge_id_.empty()) return;
+  // Chunks of consecutive edge points, each with the box of its base points and the largest
+  // displacement at the build: a displaced point lies within that plus the index's largest move
+  // of its base point.
+  for (size_t k0 = 0; k0 < edge_id_.size(); k0 += kEdgeChunk) {
+    EdgeChunk chunk;
+    chunk.lo = chunk.hi = model_.p_WB[edge_id_[k0]];
+    for (size_t k = k0; k < std::min(edge_id_.size(), k0 + kEdgeChunk); ++k) {
+      const uint32_t i = edge_id_[k];
+      chunk.lo = chunk.lo.cwiseMin(model_.p_WB[i]);
+      chunk.hi = chunk.hi.cwiseMax(model_.p_WB[i]);
+      const float d0 = model_.d0_mm[i];
+      if (std::isfinite(d0)) chunk.reach_mm = std::max(chunk.reach_mm, std::abs(d0));
+    }
+    edge_chunks_.push_back(chunk);
   }
   // A cell the radius reaches from a point at the edge lies within the radius of the edge line,
-  // and so within the radius plus half their interval of a free-edge surfel; boundary points
-  // that fall on a grid sample are not inserted, so that interval can be up to a spacing.
+  // and so within the radius plus half their interval (at most a spacing) of an edge point.
   edge_reach_mm_ = gridding_radius_mm_ + spacing_mm_;
   const size_t cells_n = static_cast<size_t>(grid_.nx) * grid_.ny;
-  edge_local_.reserve(4096);
+  edge_x_.reserve(edge_id_.size());
+  edge_y_.reserve(edge_id_.size());
+  edge_ux_.reserve(edge_id_.size());
+  edge_uy_.reserve(edge_id_.size());
   edge_d2_.assign(cells_n, INFINITY);
   edge_inside_.assign(cells_n, 1);
   edge_cells_.reserve(cells_n);
 }
 
-void ProcessSimulation::MaskBeyondFreeEdges(const Eigen::Matrix3f& R_CW) {
+void ProcessSimulation::CollectFreeEdges(const Eigen::Matrix3f& R_CW, const Eigen::Vector3f& p_WC,
+                                         const Eigen::Vector3f& lo_W, const Eigen::Vector3f& hi_W,
+                                         const SearchBox& box) {
+  edge_x_.clear();
+  edge_y_.clear();
+  edge_ux_.clear();
+  edge_uy_.clear();
+  const float moved = static_cast<float>(index_.moved_mm()) + 1e-3f;
+  const Eigen::Vector3f z_C = R_CW.row(2).transpose();
+  for (size_t c = 0; c < edge_chunks_.size(); ++c) {
+    const EdgeChunk& chunk = edge_chunks_[c];
+    const float grow = chunk.reach_mm + moved;
+    if ((chunk.lo.array() - grow > hi_W.array()).any() ||
+        (chunk.hi.array() + grow < lo_W.array()).any()) {
+      continue;
+    }
+    const size_t end = std::min(edge_id_.size(), (c + 1) * kEdgeChunk);
+    for (size_t k = c * kEdgeChunk; k < end; ++k) {
+      const uint32_t i = edge_id_[k];
+      const float d = state_.d_mm[i];
+      if (!std::isfinite(d) || model_.n_W[i].dot(z_C) < 0.2f) continue;  // as the localisation
+      const Eigen::Vector3f q = R_CW * (model_.p_WB[i] + d * model_.n_W[i] - p_WC);
+      if (std::abs(q.x()) > box.hx || std::abs(q.y()) > box.hy || q.z() < -box.hz ||
+          q.z() > box.hz_up) {
+        continue;
+      }
+      // The inward direction in the contact plane; an edge whose inward direction is along the
+      // contact normal (a wall's rim seen from above) says nothing about the plane.
+      const Eigen::Vector3f in_C = R_CW * edge_inward_[k];
+      const float in_norm = std::hypot(in_C.x(), in_C.y());
+      if (!(in_norm >= 0.3f)) continue;
+      edge_x_.push_back(q.x());
+      edge_y_.push_back(q.y());
+      edge_ux_.push_back(in_C.x() / in_norm);
+      edge_uy_.push_back(in_C.y() / in_norm);
+    }
+  }
+}
+
+void ProcessSimulation::MaskBeyondFreeEdges() {
   const int nx = grid_.nx, ny = grid_.ny;
   const double reach = edge_reach_mm_, reach2 = reach * reach;
-  for (uint32_t k : edge_local_) {
-    // The inward direction in the contact plane; an edge whose inward direction is along the
-    // contact normal (a wall's rim seen from above) says nothing about the plane.
-    const Eigen::Vector3f in_C = R_CW * model_.t_v[local_[k]];
-    const double in_norm = std::hypot(in_C.x(), in_C.y());
-    if (!(in_norm >= 0.3)) continue;
-    const double ux = in_C.x() / in_norm, uy = in_C.y() / in_norm;
-    const double ex = local_x_[k], ey = local_y_[k];
+  for (size_t k = 0; k < edge_x_.size(); ++k) {
+    const double ux = edge_ux_[k], uy = edge_uy_[k];
+    const double ex = edge_x_[k], ey = edge_y_[k];
     const int i0 =
         std::max(0, static_cast<int>(std::ceil((ex - reach - grid_.x0_mm) / grid_.dx_mm - 0.5)));
     const int i1 = std::min(
@@ -1075,8 +1153,6 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   lp.hz_up = hz_up;
   lp.d_mm = state_.d_mm.data();
   const SurfelIndex::CellOrder cells_in_order = index_.cell_order();
-  const uint32_t grid_count = static_cast<uint32_t>(model_.grid_surfel_count);
-  edge_local_.clear();
   size_t n = 0;
   index_.ForEachCandidateRange(centre_W - half_W, centre_W + half_W, [&](size_t begin, size_t end) {
     // The vector paths write up to 16 lanes past the count (and the scan reads that far).
@@ -1084,14 +1160,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     if (need > local_.size()) GrowLocal(need);  // first steps only
     const LocalBuffers buffers{local_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
                                local_cos_.data()};
-    const size_t n0 = n;
     n = Localise(cells_in_order, begin, end, lp, buffers, n);
-    // A cell's boundary surfels come last (ids ascending; they follow the grid surfels).
-    if (!free_edge_.empty() && cells_in_order.id[end - 1] >= grid_count) {
-      for (size_t k = n; k-- > n0 && local_[k] >= grid_count;) {
-        if (free_edge_[local_[k] - grid_count]) edge_local_.push_back(static_cast<uint32_t>(k));
-      }
-    }
   });
   out.surfels = static_cast<int>(n);
   const SearchBox search{hx, hy, hz, hz_up};
@@ -1107,7 +1176,10 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
              {process_.gridding, gridding_radius_mm_, process_.kriging_nugget_mm2,
               process_.kriging_slope_mm},
              gridding_, height_, mask_);
-  if (!edge_local_.empty()) MaskBeyondFreeEdges(R_CW);
+  if (!edge_chunks_.empty()) {
+    CollectFreeEdges(R_CW, p_WC, centre_W - half_W, centre_W + half_W, search);
+    if (!edge_x_.empty()) MaskBeyondFreeEdges();
+  }
   ContactResult cr = cp.force_control
                          ? solver_.SolveForce(height_, mask_, cp.force_n, pressure_)
                          : solver_.SolvePosition(height_, mask_, cp.infeed_mm, pressure_);

@@ -148,10 +148,15 @@ class ProcessSimulation {
   };
   void CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen::Vector3f& p_WC,
                       const SearchBox& box, double approach_mm, ContactPointResult& out) const;
-  void FindFreeEdges();  // fills free_edge_ and edge_reach_mm_
-  // Masks the cells beyond the part's free edges (nearest free-edge surfel under the wheel:
+  void FindFreeEdges();  // fills edge_id_, edge_inward_, edge_chunks_ and edge_reach_mm_
+  // The free-edge points in the search box (lo_W, hi_W its bounds in W): their place and inward
+  // direction in the contact plane, into edge_x_ .. edge_uy_.
+  void CollectFreeEdges(const Eigen::Matrix3f& R_CW, const Eigen::Vector3f& p_WC,
+                        const Eigen::Vector3f& lo_W, const Eigen::Vector3f& hi_W,
+                        const SearchBox& box);
+  // Masks the cells beyond the part's free edges (nearest free-edge point under the wheel:
   // outside its inward side), which the gridding radius reaches from the points at the edge.
-  void MaskBeyondFreeEdges(const Eigen::Matrix3f& R_CW);
+  void MaskBeyondFreeEdges();
   // The removal the surfels read: removal_, or removal_read_ with ghost values where masked
   // cells border removing ones, so that a surfel at the edge of the data reads its neighbours'
   // removal rather than a share of zero.
@@ -179,14 +184,21 @@ class ProcessSimulation {
   GriddingScratch gridding_;
   std::vector<float> height_, pressure_, removal_;
   std::vector<uint8_t> mask_;
-  // The part's free edges (docs/PROCESS.md, "Gridding"): per boundary surfel (id - the grid
-  // surfel count), 1 if no other face's boundary runs within 0.75 spacings (a seam is no edge);
-  // empty if the part has none. The free-edge surfels under the wheel (positions in local_*),
-  // the nearest free-edge surfel's squared distance and inward side per cell, the cells those
-  // reached, and the removal with ghost values in masked cells beside removing ones (for the
-  // surfels' bilinear read only).
-  std::vector<uint8_t> free_edge_;
-  std::vector<uint32_t> edge_local_;
+  // The part's free edges (docs/PROCESS.md, "Gridding"): the surfels on them (boundary surfels,
+  // and the grid surfels along an untrimmed face's domain edges) where no other face's edge runs
+  // within 0.75 spacings (a seam is no edge), each with its inward tangent, in chunks along the
+  // edges; empty if the part has none. Those under the wheel (in C), the nearest one's squared
+  // distance and inward side per cell, the cells those reached, and the removal with ghost
+  // values in masked cells beside removing ones (for the surfels' bilinear read only).
+  static constexpr size_t kEdgeChunk = 32;
+  struct EdgeChunk {
+    Eigen::Vector3f lo, hi;  // the base points' box, W
+    float reach_mm = 0;      // the largest |displacement| at the build
+  };
+  std::vector<uint32_t> edge_id_;
+  std::vector<Eigen::Vector3f> edge_inward_;
+  std::vector<EdgeChunk> edge_chunks_;
+  std::vector<float> edge_x_, edge_y_, edge_ux_, edge_uy_;
   std::vector<float> edge_d2_;
   std::vector<uint8_t> edge_inside_;
   std::vector<uint32_t> edge_cells_;

@@ -91,6 +91,8 @@ class SurfelIndex {
   void ForEachCellWhere(Keep&& keep, F&& f) const;
 
   double cell_mm() const { return cell_mm_; }
+  // The largest move of any surfel since the last build, mm.
+  double moved_mm() const { return moved_mm_; }
   int rebuilds() const { return rebuilds_; }
 
  private:
