@@ -17,6 +17,15 @@ namespace {
 // Errors are float; 0.1 um is far below any tolerance and prints without float noise.
 double RoundUm(double mm) { return std::round(mm * 1e4) / 1e4; }
 
+// A contact half length that holds a contact that reached reach_mm along the belt on a grid
+// too short for it: the part of the contact off the grid carried no force, so the wheel went in
+// deeper than it will on a long enough grid, and further out. A third more (and at least 1 mm),
+// rounded up to half a millimetre: on the plate tilted 10 degrees, 7.75 mm reached on the
+// default grid; 9 mm still fell short (9.25 mm reached), 10.5 mm held it.
+double SuggestedHalfLengthMm(double reach_mm) {
+  return std::ceil(std::max(1.3 * reach_mm, reach_mm + 1) * 2) / 2;
+}
+
 // A run of consecutive contact points of one path that share a condition (no contact, a contact
 // past the grid): [first, last], and the largest count seen in it. Reported as one warning when
 // it ends: the condition stops, the path changes, or the program ends.
@@ -142,6 +151,7 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
   std::vector<double> fmin(paths, INFINITY), fmax(paths, 0), fsum(paths, 0);
   std::vector<uint32_t> fcount(paths, 0);
   uint32_t no_contact = 0, collisions = 0, off_grid = 0;
+  double off_grid_reach_mm = 0;  // the farthest along the belt that contact off the grid reached
   const double half_length_mm = -simulation.grid().x0_mm;
   // Collected and sorted by contact point at the end: a run of no-contact points is only known
   // when it ends, and repeated points are known before the run.
@@ -218,6 +228,7 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
     const bool off = r.off_grid_surfels > 0 && r.collision_surfels == 0;
     extend(off_grid_run, off, idx, path, r.off_grid_surfels, close_off_grid);
     off_grid += off;
+    if (off) off_grid_reach_mm = std::max(off_grid_reach_mm, r.off_grid_reach_mm);
     if (r.no_contact) {
       ++no_contact;
     } else {
@@ -296,8 +307,10 @@ SimulationOutcome Simulate(const sim::WorkpieceModel& model, const PreparedSimul
     result.add_reasons(std::to_string(off_grid) +
                        " contact points press the wheel past the contact grid's ends (x = +-" +
                        FormatNumber(RoundUm(half_length_mm)) +
-                       " mm), where the contact is not modelled: raise "
-                       "cell.process.contactHalfLengthMm");
+                       " mm), where the contact is not modelled: it reaches x = +-" +
+                       FormatNumber(RoundUm(off_grid_reach_mm)) +
+                       " mm, so raise cell.process.contactHalfLengthMm to " +
+                       FormatNumber(SuggestedHalfLengthMm(off_grid_reach_mm)) + " mm or more");
   }
   if (!out.completed) {
     result.add_reasons("stopped after " + std::to_string(out.points_done) + " of " +

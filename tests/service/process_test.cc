@@ -462,10 +462,20 @@ TEST(SimulationResult, RejectsAContactThatRunsPastTheGridNamingTheFieldToRaise) 
   ASSERT_EQ(runs.size(), 1u);
   EXPECT_EQ(runs[0].first, 0);
 
+  // The reason says how far the contact reaches and what to set: that length holds it.
+  const std::string& reason = short_grid.reasons(0);
+  const size_t at = reason.find("contactHalfLengthMm to ");
+  ASSERT_NE(at, std::string::npos) << reason;
+  const double suggested =
+      std::stod(reason.substr(at + std::string("contactHalfLengthMm to ").size()));
+  EXPECT_GT(suggested, 7.0711) << reason;
+  EXPECT_LT(suggested, 20) << reason;
   const v1::SimulationResult long_grid =
-      SimulateJob(Replace(tilted, R"("process": {)", R"("process": { "contactHalfLengthMm": 12,)"))
+      SimulateJob(
+          Replace(tilted, R"("process": {)",
+                  R"("process": { "contactHalfLengthMm": )" + FormatNumber(suggested) + ","))
           .result;
-  EXPECT_EQ(long_grid.off_grid_points(), 0u);
+  EXPECT_EQ(long_grid.off_grid_points(), 0u) << suggested;
   EXPECT_EQ(long_grid.collision_points(), 0u);
   EXPECT_EQ(long_grid.verdict(), v1::PASS) << long_grid.reasons_size();
 }

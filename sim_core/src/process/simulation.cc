@@ -1288,6 +1288,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
           ++out.collision_surfels;
         } else if (depth > 1e-3) {
           ++out.off_grid_surfels;
+          out.off_grid_reach_mm =
+              std::max(out.off_grid_reach_mm, std::abs(static_cast<double>(qx)));
         }
       }
       // Not lowered, as ever, even where the float test put it a hair inside the grid (then it
@@ -1409,6 +1411,8 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
         ++out.collision_surfels;  // the hub, or on the grid's length yet out of reach
       } else if (depth > 1e-3) {
         ++out.off_grid_surfels;
+        out.off_grid_reach_mm =
+            std::max(out.off_grid_reach_mm, std::abs(static_cast<double>(q.x())));
       }
     }
   });

@@ -55,6 +55,7 @@ struct ContactPointResult {
   // Workpiece in the wheel's rubber beyond the contact grid's length: a contact longer than the
   // grid (a tilted or deeply pressed wheel). Not modelled there; raise the contact half length.
   int off_grid_surfels = 0;
+  double off_grid_reach_mm = 0;  // how far along the belt (|x| in C) that material reaches
 };
 
 // A numeric or process problem, counted, with the contact point where it happened.
