@@ -79,7 +79,6 @@ inline V4f Load4(const float* p) {
 inline void Store4(float* p, V4f v) { std::memcpy(p, &v, sizeof v); }
 inline void Load8(const float* p, V8f& v) { std::memcpy(&v, p, sizeof v); }
 inline void Store8(float* p, const V8f& v) { std::memcpy(p, &v, sizeof v); }
-inline void Store8(int32_t* p, const V8i& v) { std::memcpy(p, &v, sizeof v); }
 
 // floor and ceil for L lanes, clamped to +-4e6 (exact there; NaN -> -4e6): SSE2 has no rounding
 // instruction, and the libm calls cost more than the rest of a point's stencil setup.
