@@ -50,6 +50,55 @@ double SpacingEstimate(const WorkpieceModel& m) {
   return h > 0 ? h : 1.0;
 }
 
+// Points (each with a tag) that find those of them within `link_mm` of a point: sorted by the
+// cube of side link_mm they fall in, so a search looks in the 27 cubes around it. For the links
+// across the seams where faces meet (free edges, problem regions).
+class NearPoints {
+ public:
+  explicit NearPoints(double link_mm) : link_mm_(link_mm) {}
+  void Add(const Eigen::Vector3f& p, uint32_t tag) { entries_.push_back({Key(Cell(p)), tag, p}); }
+  void Sort() {
+    std::sort(entries_.begin(), entries_.end(), [](const Entry& a, const Entry& b) {
+      return a.key != b.key ? a.key < b.key : a.tag < b.tag;
+    });
+  }
+  bool empty() const { return entries_.empty(); }
+  // f(tag) for each point within link_mm of p (p itself too, if it was added), in a fixed order.
+  template <class F>
+  void ForEachWithin(const Eigen::Vector3f& p, F&& f) const {
+    const Eigen::Matrix<int64_t, 3, 1> c = Cell(p);
+    for (int64_t dz = -1; dz <= 1; ++dz) {
+      for (int64_t dy = -1; dy <= 1; ++dy) {
+        for (int64_t dx = -1; dx <= 1; ++dx) {
+          const uint64_t key = Key(c + Eigen::Matrix<int64_t, 3, 1>(dx, dy, dz));
+          auto at = std::lower_bound(entries_.begin(), entries_.end(), key,
+                                     [](const Entry& e, uint64_t k) { return e.key < k; });
+          for (; at != entries_.end() && at->key == key; ++at) {
+            if ((at->p - p).norm() <= link_mm_) f(at->tag);
+          }
+        }
+      }
+    }
+  }
+
+ private:
+  struct Entry {
+    uint64_t key;
+    uint32_t tag;
+    Eigen::Vector3f p;
+  };
+  Eigen::Matrix<int64_t, 3, 1> Cell(const Eigen::Vector3f& p) const {
+    return Eigen::Vector3d((p.cast<double>() / link_mm_).array().floor()).cast<int64_t>();
+  }
+  static uint64_t Key(const Eigen::Matrix<int64_t, 3, 1>& c) {
+    const uint64_t m = (1u << 21) - 1;
+    return (static_cast<uint64_t>(c.x()) & m) | ((static_cast<uint64_t>(c.y()) & m) << 21) |
+           ((static_cast<uint64_t>(c.z()) & m) << 42);
+  }
+  double link_mm_;
+  std::vector<Entry> entries_;
+};
+
 }  // namespace
 
 ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& state,
@@ -138,42 +187,13 @@ void ProcessSimulation::FindFreeEdges() {
   // other, on opposite inward sides (a fold under 60 degrees), form a seam: the surface runs on.
   // The others are on a free edge: a hole, or the part's rim, or a fold as sharp as a box's
   // edge, past which the surface does not go on in the contact's plane.
-  const double link_mm = 0.75 * spacing_mm_;
-  auto cell_of = [&](const Eigen::Vector3d& c) {
-    const uint64_t m = (1u << 21) - 1;
-    return (static_cast<uint64_t>(static_cast<int64_t>(c.x())) & m) |
-           ((static_cast<uint64_t>(static_cast<int64_t>(c.y())) & m) << 21) |
-           ((static_cast<uint64_t>(static_cast<int64_t>(c.z())) & m) << 42);
-  };
-  auto cell_index = [&](const Eigen::Vector3f& p) {
-    return Eigen::Vector3d((p.cast<double>() / link_mm).array().floor());
-  };
-  std::vector<std::pair<uint64_t, uint32_t>> cells;  // (cell key, edge point), sorted
-  cells.reserve(ids.size());
+  NearPoints near(0.75 * spacing_mm_);
+  for (size_t e = 0; e < ids.size(); ++e) near.Add(model_.p_WB[ids[e]], static_cast<uint32_t>(e));
+  near.Sort();
   for (size_t e = 0; e < ids.size(); ++e) {
-    cells.emplace_back(cell_of(cell_index(model_.p_WB[ids[e]])), static_cast<uint32_t>(e));
-  }
-  std::sort(cells.begin(), cells.end());
-  for (size_t e = 0; e < ids.size(); ++e) {
-    const Eigen::Vector3f& p = model_.p_WB[ids[e]];
-    const Eigen::Vector3d c = cell_index(p);
     bool seam = false;
-    for (int dz = -1; dz <= 1 && !seam; ++dz) {
-      for (int dy = -1; dy <= 1 && !seam; ++dy) {
-        for (int dx = -1; dx <= 1 && !seam; ++dx) {
-          const uint64_t key = cell_of(c + Eigen::Vector3d(dx, dy, dz));
-          for (auto at = std::lower_bound(cells.begin(), cells.end(), std::make_pair(key, 0u));
-               at != cells.end() && at->first == key; ++at) {
-            const uint32_t f = at->second;
-            if (f != e && (model_.p_WB[ids[f]] - p).norm() <= link_mm &&
-                inward[f].dot(inward[e]) < -0.5f) {
-              seam = true;
-              break;
-            }
-          }
-        }
-      }
-    }
+    near.ForEachWithin(model_.p_WB[ids[e]],
+                       [&](uint32_t f) { seam |= f != e && inward[f].dot(inward[e]) < -0.5f; });
     if (seam) continue;
     edge_id_.push_back(ids[e]);
     edge_inward_.push_back(inward[e]);
@@ -1463,23 +1483,15 @@ std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const
   // spacing of each other are linked, so a region runs on across the seam. A sorted hash of
   // their cells (of the link length) finds them.
   const double link_mm = 0.75 * TypicalSpacingMm(model);
-  auto seam_cell = [&](const Eigen::Vector3f& p) {
-    return Eigen::Vector3d((p.cast<double>() / link_mm).array().floor()).cast<int64_t>().eval();
-  };
-  auto seam_key = [](const Eigen::Matrix<int64_t, 3, 1>& c) {
-    const uint64_t m = (1u << 21) - 1;
-    return (static_cast<uint64_t>(c.x()) & m) | ((static_cast<uint64_t>(c.y()) & m) << 21) |
-           ((static_cast<uint64_t>(c.z()) & m) << 42);
-  };
-  std::vector<std::pair<uint64_t, uint32_t>> seam;  // (cell key, surfel), sorted
+  NearPoints seam(link_mm);  // the problem boundary surfels, by id
   if (link_mm > 0 && model.patches.size() > 1) {
     for (size_t i = model.grid_surfel_count; i < n; ++i) {
       const ErrorClass c = cls(i);
       if (c == ErrorClass::kUndercut || c == ErrorClass::kGouge) {
-        seam.emplace_back(seam_key(seam_cell(model.p_WB[i])), static_cast<uint32_t>(i));
+        seam.Add(model.p_WB[i], static_cast<uint32_t>(i));
       }
     }
-    std::sort(seam.begin(), seam.end());
+    seam.Sort();
   }
   for (size_t s = 0; s < n; ++s) {
     const ErrorClass c = cls(s);
@@ -1517,21 +1529,7 @@ std::vector<ProblemRegion> FindProblemRegions(const WorkpieceModel& model, const
         visit(static_cast<int32_t>(model.extra_dependents[k]));
       }
       if (i >= model.grid_surfel_count && !seam.empty()) {
-        const Eigen::Vector3f& base = model.p_WB[i];
-        const Eigen::Matrix<int64_t, 3, 1> cell = seam_cell(base);
-        for (int64_t dz = -1; dz <= 1; ++dz) {
-          for (int64_t dy = -1; dy <= 1; ++dy) {
-            for (int64_t dx = -1; dx <= 1; ++dx) {
-              const uint64_t key = seam_key(cell + Eigen::Matrix<int64_t, 3, 1>(dx, dy, dz));
-              auto at = std::lower_bound(seam.begin(), seam.end(), std::make_pair(key, 0u));
-              for (; at != seam.end() && at->first == key; ++at) {
-                if ((model.p_WB[at->second] - base).norm() <= link_mm) {
-                  visit(static_cast<int32_t>(at->second));
-                }
-              }
-            }
-          }
-        }
+        seam.ForEachWithin(model.p_WB[i], [&](uint32_t j) { visit(static_cast<int32_t>(j)); });
       }
     }
     r.centroid_mm = weight > 0 ? Eigen::Vector3d(sum / weight) : Eigen::Vector3d(plain / r.surfels);
