@@ -503,6 +503,38 @@ TEST(Process, TheVectorVersionsGiveThePlatePassBitForBit) {
   }
 }
 
+TEST(Process, TheIndexKeepsTheDisplacementsInCellOrderAsTheStepsLowerThem) {
+  // The localisation streams each surfel's displacement from the index's cell order, which the
+  // steps lower along with the state's: after every pass, and across the rebuild that deep
+  // grinding brings (moves past half a cell: 2 mm here), the two are the same bits.
+  const auto m = Build(testing::Plate(), 0.5, 0.2);
+  SurfelState state = MakeSurfelState(*m);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  ProcessSpec process;
+  process.removal_coefficient_mm2_per_n = 5e-4;  // twenty times the default: 0.8 mm a pass
+  ProcessSimulation sim(*m, state, wheel, process);
+  std::vector<PathPoint> path(2);
+  for (int k = 0; k < 2; ++k) {
+    path[k].p_WC = Eigen::Vector3d(20 + 60 * k, 25, 0.2);
+    path[k].force_n = 20;
+  }
+  const auto points = Densify(path, {0.5, 0.5});
+  for (int pass = 0; pass < 4; ++pass) {
+    for (size_t k = 0; k < points.size(); ++k) sim.Step(points[k], static_cast<int>(k));
+    const SurfelIndex::CellOrder order = sim.index().cell_order();
+    size_t lowered = 0;
+    for (size_t k = 0; k < m->size(); ++k) {
+      const uint32_t i = order.id[k];
+      ASSERT_EQ(std::bit_cast<uint32_t>(order.d[k]), std::bit_cast<uint32_t>(state.d_mm[i]))
+          << "pass " << pass << " surfel " << i;
+      lowered += state.d_mm[i] < m->d0_mm[i];
+    }
+    EXPECT_GT(lowered, 1000u);
+  }
+  EXPECT_GE(sim.index().rebuilds(), 1);
+}
+
 TEST(Process, PlatePassRemovesHammannsVolume) {
   // Hammann integrated over a straight pass at constant force: V = C_A K_A k_t V_b F L / V_w.
   const pass::PassSetup s;
@@ -830,12 +862,7 @@ int SurfelsInTheHub(const WorkpieceModel& m, const SurfelState& state, const Whe
   return n;
 }
 
-TEST(Process, FindsTheWheelInsideThePartWhereverItIs) {
-  // Poses a programmer gets wrong: the contact 30.1 mm below the stock (the plate runs through
-  // the hub), under position and force control, and the wheel turned 90 degrees about the belt
-  // direction (its disc slicing the plate). None of that material is under the wheel's face,
-  // so the step finds nothing to press on, yet the wheel is in the part: collisions, as many as
-  // a brute-force count of the surfels in the hub.
+void FindTheWheelInsideThePart() {
   const auto m = Build(testing::Plate(), 0.5, 0.2);
   SurfelState state = MakeSurfelState(*m);
   WheelSpec wheel;
@@ -866,6 +893,21 @@ TEST(Process, FindsTheWheelInsideThePartWhereverItIs) {
   EXPECT_GT(hub, 500);
   EXPECT_GE(r.collision_surfels, 0.95 * hub);
   EXPECT_EQ(state.d_mm, MakeSurfelState(*m).d_mm);  // measured only (no dwell): nothing removed
+}
+
+TEST(Process, FindsTheWheelInsideThePartWhereverItIs) {
+  // Poses a programmer gets wrong: the contact 30.1 mm below the stock (the plate runs through
+  // the hub), under position and force control, and the wheel turned 90 degrees about the belt
+  // direction (its disc slicing the plate). None of that material is under the wheel's face,
+  // so the step finds nothing to press on, yet the wheel is in the part: collisions, as many as
+  // a brute-force count of the surfels in the hub. Under each vector cap (the wheel body's
+  // preselection has a vector and a scalar version).
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kBaseline}) {
+    SCOPED_TRACE(static_cast<int>(cap));
+    const VectorIsa before = LimitVectorIsa(cap);
+    FindTheWheelInsideThePart();
+    LimitVectorIsa(before);
+  }
 }
 
 TEST(ProblemRegions, ARegionRunsOnAcrossTheSeamOfTwoPatches) {

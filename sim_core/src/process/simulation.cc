@@ -343,6 +343,7 @@ void ProcessSimulation::GrowLocal(size_t count) {
   // Every candidate is written before the filter decides, so the buffers hold all candidates.
   for (auto* v : {&local_x_, &local_y_, &local_z_, &local_cos_}) v->resize(count);
   local_.resize(count);
+  local_pos_.resize(count);
   removal_candidates_.resize(count);
   lowered_mm_.resize(count);
   collide_candidates_.resize(count);
@@ -644,23 +645,22 @@ struct LocaliseParams {
   float r_CW[9];  // row-major
   float p_WC[3], z_C[3];
   float hx, hy, hz, hz_up;
-  const float* d_mm;  // the state's displacements, by surfel id
 };
 struct LocalBuffers {
-  uint32_t* id;
+  uint32_t *id, *pos;         // the surfel's id, and its position in the index's cell order
   float *x, *y, *z, *cosine;  // q in C; n_W . z_C
 };
 
 // Appends the kept candidates among cell-order positions [begin, end) at out[n...]; returns
 // the new count. Branch-free: every candidate is written, the count advances only for those
 // kept. The vector path below computes the same operations in the same order (no FMA), so
-// both keep the same surfels with the same bits.
-size_t LocaliseScalar(const SurfelIndex::CellOrder& c, size_t begin, size_t end,
-                      const LocaliseParams& p, const LocalBuffers& out, size_t n) {
+// both keep the same surfels with the same bits. (The index's arrays and the buffers come by
+// value: pointers in a struct behind a reference would be reloaded after every store.)
+size_t LocaliseScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
+                      const LocaliseParams& p, const LocalBuffers out, size_t n) {
   const float* r = p.r_CW;
   for (size_t k = begin; k < end; ++k) {
-    const uint32_t i = c.id[k];
-    const float d = p.d_mm[i];
+    const float d = c.d[k];
     const float vx = (c.p_x[k] + d * c.n_x[k]) - p.p_WC[0];
     const float vy = (c.p_y[k] + d * c.n_y[k]) - p.p_WC[1];
     const float vz = (c.p_z[k] + d * c.n_z[k]) - p.p_WC[2];
@@ -671,7 +671,8 @@ size_t LocaliseScalar(const SurfelIndex::CellOrder& c, size_t begin, size_t end,
     // No stock (d NaN): nothing to grind. Facing away from the wheel: not under it.
     const bool drop = !std::isfinite(d) | (std::abs(qx) > p.hx) | (std::abs(qy) > p.hy) |
                       (qz < -p.hz) | (qz > p.hz_up) | (cosine < 0.2f);
-    out.id[n] = i;
+    out.id[n] = c.id[k];
+    out.pos[n] = static_cast<uint32_t>(k);
     out.x[n] = qx;
     out.y[n] = qy;
     out.z[n] = qz;
@@ -694,12 +695,12 @@ constexpr std::array<uint64_t, 256> MakePackTable() {
 }
 constexpr std::array<uint64_t, 256> kPackTable = MakePackTable();
 
-// Eight candidates at a time (AVX2): the displacement by a gather, the rest streamed from the
-// cell order, the kept lanes packed to the front and stored whole (up to 8 lanes past the
-// count). A last partial group masks its lanes; it reads past `end` into the index's padding.
-__attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder& c, size_t begin,
+// Eight candidates at a time (AVX2): streamed from the cell order, the kept lanes packed to the
+// front and stored whole (up to 8 lanes past the count). A last partial group masks its lanes;
+// it reads past `end` into the index's padding.
+__attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder c, size_t begin,
                                                     size_t end, const LocaliseParams& p,
-                                                    const LocalBuffers& out, size_t n) {
+                                                    const LocalBuffers out, size_t n) {
   const __m256 r0 = _mm256_set1_ps(p.r_CW[0]), r1 = _mm256_set1_ps(p.r_CW[1]);
   const __m256 r2 = _mm256_set1_ps(p.r_CW[2]), r3 = _mm256_set1_ps(p.r_CW[3]);
   const __m256 r4 = _mm256_set1_ps(p.r_CW[4]), r5 = _mm256_set1_ps(p.r_CW[5]);
@@ -716,8 +717,9 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
   const __m256 inf = _mm256_set1_ps(INFINITY);
   const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
   for (size_t k = begin; k < end; k += 8) {
+    const __m256i pos = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(k)), lane);
     const __m256i id = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(c.id + k));
-    const __m256 d = _mm256_i32gather_ps(p.d_mm, id, 4);
+    const __m256 d = _mm256_loadu_ps(c.d + k);
     const __m256 nx = _mm256_loadu_ps(c.n_x + k), ny = _mm256_loadu_ps(c.n_y + k);
     const __m256 nz = _mm256_loadu_ps(c.n_z + k);
     const __m256 vx =
@@ -748,6 +750,8 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
         _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(&kPackTable[mask])));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.id + n),
                         _mm256_permutevar8x32_epi32(id, perm));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.pos + n),
+                        _mm256_permutevar8x32_epi32(pos, perm));
     _mm256_storeu_ps(out.x + n, _mm256_permutevar8x32_ps(qx, perm));
     _mm256_storeu_ps(out.y + n, _mm256_permutevar8x32_ps(qy, perm));
     _mm256_storeu_ps(out.z + n, _mm256_permutevar8x32_ps(qz, perm));
@@ -764,8 +768,8 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
 // Sixteen at a time (AVX-512): the same operations in the same order, the kept lanes packed by
 // a compress and stored whole (up to 16 lanes past the count; reads up to 15 past `end`).
 __attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
-    const SurfelIndex::CellOrder& c, size_t begin, size_t end, const LocaliseParams& p,
-    const LocalBuffers& out, size_t n) {
+    const SurfelIndex::CellOrder c, size_t begin, size_t end, const LocaliseParams& p,
+    const LocalBuffers out, size_t n) {
   const __m512 r0 = _mm512_set1_ps(p.r_CW[0]), r1 = _mm512_set1_ps(p.r_CW[1]);
   const __m512 r2 = _mm512_set1_ps(p.r_CW[2]), r3 = _mm512_set1_ps(p.r_CW[3]);
   const __m512 r4 = _mm512_set1_ps(p.r_CW[4]), r5 = _mm512_set1_ps(p.r_CW[5]);
@@ -778,9 +782,11 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
   const __m512 hx = _mm512_set1_ps(p.hx), hy = _mm512_set1_ps(p.hy);
   const __m512 lo_z = _mm512_set1_ps(-p.hz), hi_z = _mm512_set1_ps(p.hz_up);
   const __m512 min_cos = _mm512_set1_ps(0.2f), inf = _mm512_set1_ps(INFINITY);
+  const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   for (size_t k = begin; k < end; k += 16) {
+    const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(k)), lane);
     const __m512i id = _mm512_loadu_si512(c.id + k);
-    const __m512 d = _mm512_i32gather_ps(id, p.d_mm, 4);
+    const __m512 d = _mm512_loadu_ps(c.d + k);
     const __m512 nx = _mm512_loadu_ps(c.n_x + k), ny = _mm512_loadu_ps(c.n_y + k);
     const __m512 nz = _mm512_loadu_ps(c.n_z + k);
     const __m512 vx =
@@ -806,6 +812,7 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
     keep &= _mm512_cmp_ps_mask(qz, hi_z, _CMP_NGT_UQ);
     keep &= _mm512_cmp_ps_mask(cosine, min_cos, _CMP_NLT_UQ);
     _mm512_storeu_si512(out.id + n, _mm512_maskz_compress_epi32(keep, id));
+    _mm512_storeu_si512(out.pos + n, _mm512_maskz_compress_epi32(keep, pos));
     _mm512_storeu_ps(out.x + n, _mm512_maskz_compress_ps(keep, qx));
     _mm512_storeu_ps(out.y + n, _mm512_maskz_compress_ps(keep, qy));
     _mm512_storeu_ps(out.z + n, _mm512_maskz_compress_ps(keep, qz));
@@ -817,8 +824,8 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
 
 #pragma GCC diagnostic pop
 
-size_t Localise(const SurfelIndex::CellOrder& c, size_t begin, size_t end, const LocaliseParams& p,
-                const LocalBuffers& out, size_t n) {
+size_t Localise(const SurfelIndex::CellOrder c, size_t begin, size_t end, const LocaliseParams& p,
+                const LocalBuffers out, size_t n) {
   switch (VectorIsaInUse()) {
     case VectorIsa::kAvx512:
       return LocaliseAvx512(c, begin, end, p, out, n);
@@ -829,6 +836,92 @@ size_t Localise(const SurfelIndex::CellOrder& c, size_t begin, size_t end, const
   }
   return LocaliseScalar(c, begin, end, p, out, n);
 }
+
+// The wheel-body check's preselection among cell-order positions [begin, end): the surfels with
+// stock outside the search box (the same q and the same box test as the localisation's, so
+// the two are complements) whose height above the parabola z = c2 x^2 - approach (below the
+// cylinder's gap, in float with a margin) exceeds `floor`. Appends their positions at out[n...]
+// and returns the new count; the exact tests, in double, follow for those few.
+struct WheelBodyParams {
+  LocaliseParams box;
+  float approach, c2, floor;
+};
+inline bool WheelBodyKeepScalar(const SurfelIndex::CellOrder& c, size_t k, const WheelBodyParams& w,
+                                float& qx, float& qy, float& qz) {
+  const LocaliseParams& p = w.box;
+  const float* r = p.r_CW;
+  const float d = c.d[k];
+  const float vx = (c.p_x[k] + d * c.n_x[k]) - p.p_WC[0];
+  const float vy = (c.p_y[k] + d * c.n_y[k]) - p.p_WC[1];
+  const float vz = (c.p_z[k] + d * c.n_z[k]) - p.p_WC[2];
+  qx = r[0] * vx + r[1] * vy + r[2] * vz;
+  qy = r[3] * vx + r[4] * vy + r[5] * vz;
+  qz = r[6] * vx + r[7] * vy + r[8] * vz;
+  const bool inside =
+      (std::abs(qx) <= p.hx) & (std::abs(qy) <= p.hy) & (qz >= -p.hz) & (qz <= p.hz_up);
+  return std::isfinite(d) & !inside & ((qz + w.approach) - w.c2 * (qx * qx) > w.floor);
+}
+size_t WheelBodyScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
+                       const WheelBodyParams& w, uint32_t* out, size_t n) {
+  for (size_t k = begin; k < end; ++k) {
+    float qx, qy, qz;
+    out[n] = static_cast<uint32_t>(k);
+    n += WheelBodyKeepScalar(c, k, w, qx, qy, qz);
+  }
+  return n;
+}
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593, as above
+__attribute__((target("avx512f,avx512dq,avx512vl"))) size_t WheelBodyAvx512(
+    const SurfelIndex::CellOrder c, size_t begin, size_t end, const WheelBodyParams& w,
+    uint32_t* out, size_t n) {
+  const LocaliseParams& p = w.box;
+  const __m512 r0 = _mm512_set1_ps(p.r_CW[0]), r1 = _mm512_set1_ps(p.r_CW[1]);
+  const __m512 r2 = _mm512_set1_ps(p.r_CW[2]), r3 = _mm512_set1_ps(p.r_CW[3]);
+  const __m512 r4 = _mm512_set1_ps(p.r_CW[4]), r5 = _mm512_set1_ps(p.r_CW[5]);
+  const __m512 r6 = _mm512_set1_ps(p.r_CW[6]), r7 = _mm512_set1_ps(p.r_CW[7]);
+  const __m512 r8 = _mm512_set1_ps(p.r_CW[8]);
+  const __m512 ox = _mm512_set1_ps(p.p_WC[0]), oy = _mm512_set1_ps(p.p_WC[1]);
+  const __m512 oz = _mm512_set1_ps(p.p_WC[2]);
+  const __m512 hx = _mm512_set1_ps(p.hx), hy = _mm512_set1_ps(p.hy);
+  const __m512 lo_z = _mm512_set1_ps(-p.hz), hi_z = _mm512_set1_ps(p.hz_up);
+  const __m512 approach = _mm512_set1_ps(w.approach), c2 = _mm512_set1_ps(w.c2);
+  const __m512 floor = _mm512_set1_ps(w.floor), inf = _mm512_set1_ps(INFINITY);
+  const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  for (size_t k = begin; k < end; k += 16) {
+    const __m512 d = _mm512_loadu_ps(c.d + k);
+    const __m512 vx = _mm512_sub_ps(
+        _mm512_add_ps(_mm512_loadu_ps(c.p_x + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_x + k))),
+        ox);
+    const __m512 vy = _mm512_sub_ps(
+        _mm512_add_ps(_mm512_loadu_ps(c.p_y + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_y + k))),
+        oy);
+    const __m512 vz = _mm512_sub_ps(
+        _mm512_add_ps(_mm512_loadu_ps(c.p_z + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_z + k))),
+        oz);
+    const __m512 qx = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r0, vx), _mm512_mul_ps(r1, vy)),
+                                    _mm512_mul_ps(r2, vz));
+    const __m512 qy = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r3, vx), _mm512_mul_ps(r4, vy)),
+                                    _mm512_mul_ps(r5, vz));
+    const __m512 qz = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r6, vx), _mm512_mul_ps(r7, vy)),
+                                    _mm512_mul_ps(r8, vz));
+    const size_t left = end - k;
+    __mmask16 valid = left >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << left) - 1);
+    valid &= _mm512_cmp_ps_mask(_mm512_abs_ps(d), inf, _CMP_LT_OQ);  // finite
+    __mmask16 inside = _mm512_cmp_ps_mask(_mm512_abs_ps(qx), hx, _CMP_LE_OQ);
+    inside &= _mm512_cmp_ps_mask(_mm512_abs_ps(qy), hy, _CMP_LE_OQ);
+    inside &= _mm512_cmp_ps_mask(qz, lo_z, _CMP_GE_OQ);
+    inside &= _mm512_cmp_ps_mask(qz, hi_z, _CMP_LE_OQ);
+    const __m512 above =
+        _mm512_sub_ps(_mm512_add_ps(qz, approach), _mm512_mul_ps(c2, _mm512_mul_ps(qx, qx)));
+    const __mmask16 keep = valid & ~inside & _mm512_cmp_ps_mask(above, floor, _CMP_GT_OQ);
+    const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(k)), lane);
+    _mm512_storeu_si512(out + n, _mm512_maskz_compress_epi32(keep, pos));
+    n += static_cast<size_t>(__builtin_popcount(keep));
+  }
+  return n;
+}
+#pragma GCC diagnostic pop
 
 // --- Removal ----------------------------------------------------------------------------
 
@@ -1171,15 +1264,14 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   lp.hy = hy;
   lp.hz = hz;
   lp.hz_up = hz_up;
-  lp.d_mm = state_.d_mm.data();
   const SurfelIndex::CellOrder cells_in_order = index_.cell_order();
   size_t n = 0;
   index_.ForEachCandidateRange(centre_W - half_W, centre_W + half_W, [&](size_t begin, size_t end) {
     // The vector paths write up to 16 lanes past the count (and the scan reads that far).
     const size_t need = n + (end - begin) + 16;
     if (need > local_.size()) GrowLocal(need);  // first steps only
-    const LocalBuffers buffers{local_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
-                               local_cos_.data()};
+    const LocalBuffers buffers{local_.data(),   local_pos_.data(), local_x_.data(),
+                               local_y_.data(), local_z_.data(),   local_cos_.data()};
     n = Localise(cells_in_order, begin, end, lp, buffers, n);
   });
   out.surfels = static_cast<int>(n);
@@ -1329,6 +1421,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   // Lowering, in position order. Local pointers: the uint8_t stores below may alias anything
   // reached through `this`.
   const uint32_t* lid = local_.data();
+  const uint32_t* lpos = local_pos_.data();  // in the cell order read above
+  float* d_cell = index_.cell_d();
   const float* area = model_.area_mm2.data();
   float* d_state = state_.d_mm.data();
   int32_t* first_touch = first_touch_.data();
@@ -1347,6 +1441,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     const uint32_t i = lid[lists.lowered[c]];
     const float d_new = d_state[i] - dd;
     d_state[i] = d_new;
+    d_cell[lpos[lists.lowered[c]]] = d_new;
     volume[c & 3] += static_cast<double>(dd) * area[i];
     moved = std::max(moved, static_cast<double>(d_build[i]) - d_new);
     if (first_touch[i] < 0) first_touch[i] = index;
@@ -1414,25 +1509,41 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
            meets_disc(lo.x(), hi.x(), lo.z(), std::min(hi.z(), -box.hz));
   };
   const SurfelIndex::CellOrder c = index_.cell_order();
-  const float* d_mm = state_.d_mm.data();
+  // Only material deeper in the cylinder than the counts' least depth matters; the cylinder's
+  // gap is at least x^2 / 2R (and the edge's adds to it), so the preselection's parabola keeps
+  // every such surfel (a smaller coefficient and a lower floor than exact: float rounding).
+  WheelBodyParams w;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) w.box.r_CW[3 * i + j] = R_CW(i, j);
+    w.box.p_WC[i] = p_WC[i];
+    w.box.z_C[i] = 0;  // unused
+  }
+  w.box.hx = box.hx;
+  w.box.hy = box.hy;
+  w.box.hz = box.hz;
+  w.box.hz_up = box.hz_up;
+  w.approach = static_cast<float>(approach_mm);
+  w.c2 = static_cast<float>(0.998 / (2 * wheel_.radius_mm));
+  const double least_depth = std::min(1e-3, wheel_.rubber_thickness_mm);
+  w.floor = static_cast<float>(0.9 * least_depth - 1e-4);
+  const bool avx512 = VectorIsaInUse() == VectorIsa::kAvx512;
+  uint32_t picked[64];
   index_.ForEachCellWhere(may_hold, [&](size_t begin, size_t end) {
-    for (size_t k = begin; k < end; ++k) {
-      const float d = d_mm[c.id[k]];
-      if (!std::isfinite(d)) continue;  // no stock
-      const Eigen::Vector3f p(c.p_x[k] + d * c.n_x[k], c.p_y[k] + d * c.n_y[k],
-                              c.p_z[k] + d * c.n_z[k]);
-      const Eigen::Vector3f q = R_CW * (p - p_WC);
-      if (std::abs(q.x()) <= box.hx && std::abs(q.y()) <= box.hy && q.z() >= -box.hz &&
-          q.z() <= box.hz_up) {
-        continue;  // the step's own (localised, or facing away from the wheel)
-      }
-      const double depth = q.z() + approach_mm - WheelGap(wheel_, q.x(), q.y());  // -inf outside
-      if (depth > wheel_.rubber_thickness_mm || (depth > 1e-3 && std::abs(q.x()) <= -grid_.x0_mm)) {
-        ++out.collision_surfels;  // the hub, or on the grid's length yet out of reach
-      } else if (depth > 1e-3) {
-        ++out.off_grid_surfels;
-        out.off_grid_reach_mm =
-            std::max(out.off_grid_reach_mm, std::abs(static_cast<double>(q.x())));
+    for (size_t at = begin; at < end; at += 48) {
+      const size_t stop = std::min(end, at + 48);  // 48 + 16 lanes of overhang fit `picked`
+      const size_t m = avx512 ? WheelBodyAvx512(c, at, stop, w, picked, 0)
+                              : WheelBodyScalar(c, at, stop, w, picked, 0);
+      for (size_t j = 0; j < m; ++j) {
+        float qx, qy, qz;
+        if (!WheelBodyKeepScalar(c, picked[j], w, qx, qy, qz)) continue;  // (the same bits)
+        const double x = qx;
+        const double depth = qz + approach_mm - WheelGap(wheel_, x, qy);  // -inf outside
+        if (depth > wheel_.rubber_thickness_mm || (depth > 1e-3 && std::abs(x) <= -grid_.x0_mm)) {
+          ++out.collision_surfels;  // the hub, or on the grid's length yet out of reach
+        } else if (depth > 1e-3) {
+          ++out.off_grid_surfels;
+          out.off_grid_reach_mm = std::max(out.off_grid_reach_mm, std::abs(x));
+        }
       }
     }
   });

@@ -22,7 +22,7 @@ SurfelIndex::SurfelIndex(const WorkpieceModel& model, const SurfelState& state, 
   ids_.assign(model.size() + kCellOrderPad, 0);
   surfel_key_.resize(model.size());
   d_build_.resize(model.size());
-  for (auto* a : {&p_x_, &p_y_, &p_z_, &n_x_, &n_y_, &n_z_}) {
+  for (auto* a : {&p_x_, &p_y_, &p_z_, &n_x_, &n_y_, &n_z_, &d_}) {
     a->resize(model.size() + kCellOrderPad);
     std::fill(a->begin() + model.size(), a->end(), 0.0f);
   }
@@ -102,6 +102,7 @@ void SurfelIndex::Build(const SurfelState& state) {
     n_x_[k] = model_.n_W[i].x();
     n_y_[k] = model_.n_W[i].y();
     n_z_[k] = model_.n_W[i].z();
+    d_[k] = state.d_mm[i];
   }
   std::copy(state.d_mm.begin(), state.d_mm.end(), d_build_.begin());
   moved_mm_ = 0;

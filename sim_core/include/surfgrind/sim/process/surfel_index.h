@@ -56,19 +56,26 @@ class SurfelIndex {
   void Query(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
              std::vector<uint32_t>& out) const;
 
-  // The surfels in cell order: position k holds surfel id[k], its base point p_WB (mm) and its
-  // unit design normal n_W. Valid until the next rebuild (Refresh). kCellOrderPad positions
-  // past the last surfel hold id 0 and zeros (vector lanes may read them, never use them).
+  // The surfels in cell order: position k holds surfel id[k], its base point p_WB (mm), its
+  // unit design normal n_W and its displacement d (mm, as the state's at the last build, then
+  // as whoever lowers it through cell_d() keeps it: the contact step lowers both, so its
+  // localisation streams d instead of gathering it by id). Valid until the next rebuild
+  // (Refresh). kCellOrderPad positions past the last surfel hold id 0 and zeros (vector lanes
+  // may read them, never use them).
   static constexpr size_t kCellOrderPad = 16;
   struct CellOrder {
     const uint32_t* id;
     const float *p_x, *p_y, *p_z;
     const float *n_x, *n_y, *n_z;
+    const float* d;
   };
   CellOrder cell_order() const {
     return {ids_.data(), p_x_.data(), p_y_.data(), p_z_.data(),
-            n_x_.data(), n_y_.data(), n_z_.data()};
+            n_x_.data(), n_y_.data(), n_z_.data(), d_.data()};
   }
+  // The displacements in cell order, to lower a surfel at position k: set cell_d()[k] to the
+  // value given to the state's d_mm[id[k]] (and note the move as ever).
+  float* cell_d() { return d_.data(); }
 
   // The same superset as Query without copying it: calls f(begin, end) with the cell-order
   // positions [begin, end) of each occupied cell, in the order Query appends them.
@@ -131,7 +138,7 @@ class SurfelIndex {
   std::vector<uint32_t> ids_;
   std::vector<uint64_t> surfel_key_;  // scratch for the build
   std::vector<float> d_build_;        // each surfel's displacement when the index was built
-  SurfelArray<float> p_x_, p_y_, p_z_, n_x_, n_y_, n_z_;  // in cell order (see CellOrder)
+  SurfelArray<float> p_x_, p_y_, p_z_, n_x_, n_y_, n_z_, d_;  // in cell order (see CellOrder)
   uint64_t mask_ = 0;
   // The occupied layers [z0, z1] of each occupied column (ix, iy): a query box is much taller
   // than the surface it meets (it takes in the wheel's rubber), and probing each of its empty
