@@ -112,7 +112,9 @@ CellInputs CellFromProto(const v1::Cell& cell, const std::filesystem::path& base
   in.process.grid_nx = grid_count(p.has_contact_grid_nx(), p.contact_grid_nx(), "contactGridNx");
   in.process.grid_ny = grid_count(p.has_contact_grid_ny(), p.contact_grid_ny(), "contactGridNy");
   if (p.has_contact_half_length_mm()) {
-    in.process.half_length_mm = Positive(p.contact_half_length_mm(), pf + ".contactHalfLengthMm");
+    in.process.half_length_mm =
+        AtLeast(Positive(p.contact_half_length_mm(), pf + ".contactHalfLengthMm"),
+                limits::kMinContactHalfLengthMm, pf + ".contactHalfLengthMm", " mm");
     if (in.process.half_length_mm >= in.wheel.radius_mm) {
       ThrowInvalid(pf + ".contactHalfLengthMm", "is " + FormatNumber(in.process.half_length_mm) +
                                                     ", expected less than the wheel radius " +

@@ -211,6 +211,11 @@ TEST(Program, RejectsAbsurdMagnitudesNamingTheFieldAndTheLimit) {
        "cell.wheel.youngsModulusMpa", "at least 0.001 MPa"},
       {Replace(PlatePass(), R"("rubberThicknessMm": 20)", R"("rubberThicknessMm": 1e300)"),
        "cell.wheel.rubberThicknessMm", "thicker than the wheel's radius radiusMm = 50 mm"},
+      // A grid nanometres long would need the wheel pressed metres deep to carry the force.
+      {Replace(PlatePass(), R"("pressureExponent": 1.0)",
+               R"("pressureExponent": 1.0, "contactHalfLengthMm": 1e-9)"),
+       "cell.process.contactHalfLengthMm",
+       "is 1e-09 mm, far below any sensible value (at least 0.1 mm)"},
   };
   for (const Case& c : cases) {
     SCOPED_TRACE(c.where);

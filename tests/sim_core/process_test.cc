@@ -74,6 +74,41 @@ TEST(SurfelIndex, FindsEverySurfelThatABruteForceScanFindsEvenAfterTheyMove) {
   EXPECT_GE(index.rebuilds(), 1);  // 1.8 mm of moves through 2 mm cells: past half a cell
 }
 
+TEST(SurfelIndex, ABoxFarLargerThanThePartVisitsEachSurfelOnce) {
+  // A wheel pressed absurdly deep asks for a box kilometres tall: the index walks only the
+  // occupied cells' bounds (it used to walk every layer of the box, for hours), and a box with
+  // NaN bounds is the whole part.
+  const auto m = Build(testing::Sphere(20), 0.5, 0.3);
+  SurfelState s = MakeSurfelState(*m);
+  SurfelIndex index(*m, s, 2.0);
+  using Box = std::pair<Eigen::Vector3f, Eigen::Vector3f>;
+  const Eigen::Vector3f huge = Eigen::Vector3f::Constant(1e9f);
+  const Eigen::Vector3f nan = Eigen::Vector3f::Constant(NAN);
+  const Box boxes[] = {
+      {-huge, huge}, {nan, nan}, {Eigen::Vector3f(-1, -1, -1e9f), Eigen::Vector3f(1, 1, 1e9f)}};
+  for (const auto& [lo, hi] : boxes) {
+    std::vector<int> visits(m->size(), 0);
+    index.ForEachCandidateRange(lo, hi, [&](size_t begin, size_t end) {
+      for (size_t k = begin; k < end; ++k) ++visits[index.cell_order().id[k]];
+    });
+    std::vector<uint32_t> queried;
+    index.Query(lo, hi, queried);
+    size_t inside = 0;
+    for (size_t i = 0; i < m->size(); ++i) {
+      const Eigen::Vector3f p = s.DisplacedPoint(*m, i);
+      const bool in = std::isnan(lo.x()) ||
+                      ((p.array() >= lo.array()).all() && (p.array() <= hi.array()).all());
+      inside += in;
+      if (in) {
+        ASSERT_EQ(visits[i], 1) << "surfel " << i;
+      }
+      ASSERT_LE(visits[i], 1);
+    }
+    EXPECT_GT(inside, 100u);
+    EXPECT_GE(queried.size(), inside);
+  }
+}
+
 TEST(SurfelIndex, TheCellHierarchyFindsEverySurfelInABoxAsABruteForceScanDoes) {
   // A sphere ground down on its cap (displaced points move along -n, by different amounts), the
   // hierarchy asked for boxes (keep: the node's box overlaps the query box): every surfel whose

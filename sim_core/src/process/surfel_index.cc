@@ -67,12 +67,20 @@ void SurfelIndex::BuildColumns() {
 void SurfelIndex::Build(const SurfelState& state) {
   const size_t n = model_.size();
   std::fill(keys_.begin(), keys_.end(), kEmpty);
+  occupied_lo_ = {INT64_MAX, INT64_MAX, INT64_MAX};
+  occupied_hi_ = {-1, -1, -1};
   for (size_t i = 0; i < n; ++i) {
     const Eigen::Vector3d c = (state.DisplacedPoint(model_, i).cast<double>() - origin_) / cell_mm_;
-    surfel_key_[i] =
-        Key(static_cast<int64_t>(std::floor(c.x())), static_cast<int64_t>(std::floor(c.y())),
-            static_cast<int64_t>(std::floor(c.z())));
+    const std::array<int64_t, 3> cell{static_cast<int64_t>(std::floor(c.x())),
+                                      static_cast<int64_t>(std::floor(c.y())),
+                                      static_cast<int64_t>(std::floor(c.z()))};
+    surfel_key_[i] = Key(cell[0], cell[1], cell[2]);
+    for (int axis = 0; axis < 3; ++axis) {
+      occupied_lo_[axis] = std::min(occupied_lo_[axis], cell[axis]);
+      occupied_hi_[axis] = std::max(occupied_hi_[axis], cell[axis]);
+    }
   }
+  if (n == 0) occupied_lo_ = {0, 0, 0};  // no cells: every box is empty (hi < lo)
   // Count per cell (end_ holds the count), then prefix sums, then place the ids.
   for (size_t i = 0; i < n; ++i) {
     uint64_t slot = Mix(surfel_key_[i]) & mask_;
@@ -174,6 +182,27 @@ uint32_t SurfelIndex::BuildNode(uint32_t begin, uint32_t end) {
   return at;
 }
 
+std::array<int64_t, 6> SurfelIndex::CellBox(const Eigen::Vector3f& lo,
+                                            const Eigen::Vector3f& hi) const {
+  const double pad = moved_mm_;
+  const Eigen::Vector3d a =
+      (lo.cast<double>() - origin_ - Eigen::Vector3d::Constant(pad)) / cell_mm_;
+  const Eigen::Vector3d b =
+      (hi.cast<double>() - origin_ + Eigen::Vector3d::Constant(pad)) / cell_mm_;
+  std::array<int64_t, 6> box;
+  for (int axis = 0; axis < 3; ++axis) {
+    // In double until cut to the bounds, so that no huge or NaN value is cast to an integer.
+    const double first = static_cast<double>(occupied_lo_[axis]);
+    const double last = static_cast<double>(occupied_hi_[axis]);
+    double c0 = std::floor(a[axis]), c1 = std::floor(b[axis]);
+    if (!(c0 >= first)) c0 = first;
+    if (!(c1 <= last)) c1 = last;
+    box[axis] = static_cast<int64_t>(std::min(c0, last + 1));
+    box[axis + 3] = static_cast<int64_t>(std::max(c1, first - 1));
+  }
+  return box;
+}
+
 void SurfelIndex::Refresh(const SurfelState& state) {
   if (moved_mm_ > 0.5 * cell_mm_) {
     Build(state);
@@ -185,17 +214,7 @@ void SurfelIndex::Refresh(const SurfelState& state) {
 void SurfelIndex::Query(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
                         std::vector<uint32_t>& out) const {
   out.clear();
-  const double pad = moved_mm_;
-  const Eigen::Vector3d a =
-      (lo.cast<double>() - origin_ - Eigen::Vector3d::Constant(pad)) / cell_mm_;
-  const Eigen::Vector3d b =
-      (hi.cast<double>() - origin_ + Eigen::Vector3d::Constant(pad)) / cell_mm_;
-  const int64_t x0 = std::max<int64_t>(0, static_cast<int64_t>(std::floor(a.x())));
-  const int64_t y0 = std::max<int64_t>(0, static_cast<int64_t>(std::floor(a.y())));
-  const int64_t z0 = std::max<int64_t>(0, static_cast<int64_t>(std::floor(a.z())));
-  const int64_t x1 = static_cast<int64_t>(std::floor(b.x()));
-  const int64_t y1 = static_cast<int64_t>(std::floor(b.y()));
-  const int64_t z1 = static_cast<int64_t>(std::floor(b.z()));
+  const auto [x0, y0, z0, x1, y1, z1] = CellBox(lo, hi);
   for (int64_t iz = z0; iz <= z1; ++iz) {
     for (int64_t iy = y0; iy <= y1; ++iy) {
       for (int64_t ix = x0; ix <= x1; ++ix) {

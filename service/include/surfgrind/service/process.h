@@ -31,6 +31,7 @@ inline constexpr double kMaxAngleDeg = 360;                 // |A|, |B|, |C|, |W
 inline constexpr double kMaxForceN = 10'000;                // belt grinding presses 5 to 500 N
 inline constexpr double kMinFeedMmPerS = 1e-3;              // 1 um/s
 inline constexpr double kMaxFeedMmPerS = 10'000;            // 10 m/s
+inline constexpr double kMinContactHalfLengthMm = 0.1;      // contacts are millimetres long
 }  // namespace limits
 
 struct CellInputs {

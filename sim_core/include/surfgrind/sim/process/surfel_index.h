@@ -106,6 +106,10 @@ class SurfelIndex {
   void Build(const SurfelState& state);
   void BuildColumns();
   void BuildHierarchy(const SurfelState& state);
+  // The cells {x0, y0, z0, x1, y1, z1} of the box [lo, hi] grown by the largest move, cut to
+  // the occupied cells' bounds (a box far larger than the part, from a wheel pressed absurdly
+  // deep, costs no more than the part; NaN bounds give the whole part).
+  std::array<int64_t, 6> CellBox(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi) const;
   uint32_t BuildNode(uint32_t begin, uint32_t end);  // over hier_cells_[begin, end)
   static uint64_t Mix(uint64_t k) {                  // splitmix64 finaliser
     k ^= k >> 30;
@@ -132,6 +136,7 @@ class SurfelIndex {
   double moved_mm_ = 0;
   int rebuilds_ = 0;
   Eigen::Vector3d origin_;
+  std::array<int64_t, 3> occupied_lo_{0, 0, 0}, occupied_hi_{-1, -1, -1};  // cells, inclusive
   // Open-addressing table from cell key to the range [begin, end) of `ids_`.
   std::vector<uint64_t> keys_;
   std::vector<uint32_t> begin_, end_;
@@ -198,18 +203,8 @@ void SurfelIndex::ForEachCellWhere(Keep&& keep, F&& f) const {
 template <class F>
 void SurfelIndex::ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
                                         F&& f) {
-  const double pad = moved_mm_;
-  const Eigen::Vector3d a =
-      (lo.cast<double>() - origin_ - Eigen::Vector3d::Constant(pad)) / cell_mm_;
-  const Eigen::Vector3d b =
-      (hi.cast<double>() - origin_ + Eigen::Vector3d::Constant(pad)) / cell_mm_;
-  const int64_t x0 = std::max<int64_t>(0, static_cast<int64_t>(std::floor(a.x())));
-  const int64_t y0 = std::max<int64_t>(0, static_cast<int64_t>(std::floor(a.y())));
-  const int64_t z0 = std::max<int64_t>(0, static_cast<int64_t>(std::floor(a.z())));
-  const int64_t x1 = static_cast<int64_t>(std::floor(b.x()));
-  const int64_t y1 = static_cast<int64_t>(std::floor(b.y()));
-  const int64_t z1 = static_cast<int64_t>(std::floor(b.z()));
-  const std::array<int64_t, 6> box{x0, y0, z0, x1, y1, z1};
+  const std::array<int64_t, 6> box = CellBox(lo, hi);
+  const auto [x0, y0, z0, x1, y1, z1] = box;
   if (box != cached_box_) {
     cached_ranges_.clear();
     // Each column's occupied layers first, then the cells in Query's order (z, y, x).
