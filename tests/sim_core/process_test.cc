@@ -538,6 +538,55 @@ TEST(Process, TheVectorVersionsGiveThePlatePassBitForBit) {
   }
 }
 
+TEST(Process, TheVectorVersionsReadTheRemovalGridsEdgesBitForBit) {
+  // A grid shorter than the contact and a face without rounded edges, the wheel set 0.1 mm into
+  // the stock: every cell removes, the edge cells too, so surfels within half a cell of the
+  // grid's ends read its clamped edges (the 16-lane scan from a padded copy). Every surfel's
+  // displacement must be the same bits under each cap.
+  const auto m = Build(testing::Plate(), 0.25, 0.2);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  wheel.edge_radius_mm = 0;
+  ProcessSpec process;
+  process.half_length_mm = 2;
+  std::vector<PathPoint> path(2);
+  for (int k = 0; k < 2; ++k) {
+    path[k].p_WC = Eigen::Vector3d(30 + 40 * k, 25, 0.2);
+    path[k].force_control = false;
+    path[k].infeed_mm = 0.1;
+  }
+  const auto points = Densify(path, {0.25, 0.5});
+  std::vector<float> first;
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
+    const VectorIsa before = LimitVectorIsa(cap);
+    SurfelState state = MakeSurfelState(*m);
+    ProcessSimulation sim(*m, state, wheel, process);
+    int edge_cells_removing = 0;
+    for (size_t k = 0; k < points.size(); ++k) {
+      sim.Step(points[k], static_cast<int>(k), {.trace = k == points.size() / 2});
+      if (k != points.size() / 2) continue;
+      const ContactTrace& t = sim.last_trace();
+      for (int j = 0; j < t.grid.ny; ++j) {
+        for (int i = 0; i < t.grid.nx; ++i) {
+          const bool edge = i == 0 || j == 0 || i == t.grid.nx - 1 || j == t.grid.ny - 1;
+          edge_cells_removing += edge && t.removal_mm[i + static_cast<size_t>(t.grid.nx) * j] > 0;
+        }
+      }
+    }
+    LimitVectorIsa(before);
+    EXPECT_EQ(edge_cells_removing, 2 * (64 + 64) - 4) << "cap " << static_cast<int>(cap);
+    if (first.empty()) {
+      first.assign(state.d_mm.begin(), state.d_mm.end());
+      continue;
+    }
+    size_t differ = 0;
+    for (size_t i = 0; i < first.size(); ++i) {
+      differ += std::bit_cast<uint32_t>(first[i]) != std::bit_cast<uint32_t>(state.d_mm[i]);
+    }
+    EXPECT_EQ(differ, 0u) << "cap " << static_cast<int>(cap);
+  }
+}
+
 TEST(Process, TheIndexKeepsTheDisplacementsInCellOrderAsTheStepsLowerThem) {
   // The localisation streams each surfel's displacement from the index's cell order, which the
   // steps lower along with the state's: after every pass, and across the rebuild that deep

@@ -121,6 +121,7 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   pressure_.assign(cells, 0.0f);
   removal_.assign(cells, 0.0f);
   removal_read_.assign(cells, 0.0f);
+  removal_padded_.assign(static_cast<size_t>(grid_.nx + 2) * (grid_.ny + 2), 0.0f);
   mask_.assign(cells, 0);
   gridding_.cell_start.assign(cells + 1, 0);
   gridding_.cursor.reserve(cells);
@@ -959,6 +960,10 @@ struct RemovalScan {
   float u_max, v_max;  // on the grid: u, v in [-0.5, u_max] x [-0.5, v_max]
   float hub_z, coll_c2, coll_c0;
   const float* removal;  // the removal grid, nx * ny, cell (i, j) at i + nx j
+  // The same with its edge cells repeated around it, (nx + 2) x (ny + 2), cell (i, j) at
+  // (i + 1) + (nx + 2) (j + 1), valid in the removing cells' rows (the 16-lane scan reads the
+  // two columns of a row pair as one 64-bit lane, with no clamping).
+  const float* removal_padded;
   int nx, ny;
 };
 struct RemovalLists {
@@ -1120,8 +1125,11 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) void ScanRemovalAvx512(
   const __m512 c0 = _mm512_set1_ps(f.coll_c0), min_cos = _mm512_set1_ps(0.2f);
   const __m512 zero = _mm512_setzero_ps();
   const __m512i izero = _mm512_setzero_si512(), ione = _mm512_set1_epi32(1);
-  const __m512i last_i = _mm512_set1_epi32(f.nx - 1), last_j = _mm512_set1_epi32(f.ny - 1);
-  const __m512i row = _mm512_set1_epi32(f.nx);
+  const __m512i pad_row = _mm512_set1_epi32(f.nx + 2);
+  const __m256i pad_row8 = _mm256_set1_epi32(f.nx + 2);
+  const __m512i evens =
+      _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+  const __m512i odds = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
   const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   for (size_t s = 0; s < n; s += 16) {
     const __m512 qx = _mm512_loadu_ps(xs + s), qy = _mm512_loadu_ps(ys + s);
@@ -1157,16 +1165,27 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) void ScanRemovalAvx512(
     j0 = _mm512_mask_sub_epi32(j0, _mm512_cmp_ps_mask(v, zero, _CMP_LT_OQ), j0, ione);
     const __m512 fu = _mm512_sub_ps(u, _mm512_cvtepi32_ps(i0));
     const __m512 fv = _mm512_sub_ps(v, _mm512_cvtepi32_ps(j0));
-    const __m512i ia = _mm512_max_epi32(i0, izero);
-    const __m512i ib = _mm512_min_epi32(_mm512_add_epi32(i0, ione), last_i);
-    const __m512i ja = _mm512_mullo_epi32(_mm512_max_epi32(j0, izero), row);
-    const __m512i jb =
-        _mm512_mullo_epi32(_mm512_min_epi32(_mm512_add_epi32(j0, ione), last_j), row);
-    // Lanes off the grid or out of the box read nothing and are dropped.
-    const __m512 r00 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ia, ja), f.removal, 4);
-    const __m512 r10 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ib, ja), f.removal, 4);
-    const __m512 r01 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ia, jb), f.removal, 4);
-    const __m512 r11 = _mm512_mask_i32gather_ps(zero, sel, _mm512_add_epi32(ib, jb), f.removal, 4);
+    // The padded grid holds what the clamped indices read (the scalar scan's), so the pair of
+    // columns i0, i0 + 1 of each row is one 64-bit read: half the gathered elements. Lanes off
+    // the grid or out of the box read nothing and are dropped.
+    const __m512i at = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_add_epi32(j0, ione), pad_row),
+                                        _mm512_add_epi32(i0, ione));
+    const __m256i at_lo = _mm512_castsi512_si256(at), at_hi = _mm512_extracti32x8_epi32(at, 1);
+    const __m256i at_lo_b = _mm256_add_epi32(at_lo, pad_row8);
+    const __m256i at_hi_b = _mm256_add_epi32(at_hi, pad_row8);
+    const __mmask8 sel_lo = static_cast<__mmask8>(sel), sel_hi = static_cast<__mmask8>(sel >> 8);
+    const __m512 a_lo =
+        _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_lo, at_lo, f.removal_padded, 4));
+    const __m512 a_hi =
+        _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_hi, at_hi, f.removal_padded, 4));
+    const __m512 b_lo = _mm512_castsi512_ps(
+        _mm512_mask_i32gather_epi64(izero, sel_lo, at_lo_b, f.removal_padded, 4));
+    const __m512 b_hi = _mm512_castsi512_ps(
+        _mm512_mask_i32gather_epi64(izero, sel_hi, at_hi_b, f.removal_padded, 4));
+    const __m512 r00 = _mm512_permutex2var_ps(a_lo, evens, a_hi);
+    const __m512 r10 = _mm512_permutex2var_ps(a_lo, odds, a_hi);
+    const __m512 r01 = _mm512_permutex2var_ps(b_lo, evens, b_hi);
+    const __m512 r11 = _mm512_permutex2var_ps(b_lo, odds, b_hi);
     const __m512 gu = _mm512_sub_ps(one, fu), gv = _mm512_sub_ps(one, fv);
     __m512 dh = _mm512_mul_ps(_mm512_mul_ps(gu, gv), r00);
     dh = _mm512_add_ps(dh, _mm512_mul_ps(_mm512_mul_ps(fu, gv), r10));
@@ -1369,6 +1388,18 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   scan.coll_c2 = coll_c2;
   scan.coll_c0 = coll_c0;
   scan.removal = removal_read;
+  if (VectorIsaInUse() == VectorIsa::kAvx512 && jmax >= 0) {
+    // The padded copy, in the rows the removing cells' box reads (edge cells repeated).
+    const int px = nx + 2;
+    for (int jp = std::max(jmin - 2, 0); jp <= std::min(jmax + 3, ny + 1); ++jp) {
+      const float* src = removal_read + static_cast<size_t>(nx) * std::clamp(jp - 1, 0, ny - 1);
+      float* dst = removal_padded_.data() + static_cast<size_t>(px) * jp;
+      dst[0] = src[0];
+      std::memcpy(dst + 1, src, sizeof(float) * nx);
+      dst[nx + 1] = src[nx - 1];
+    }
+  }
+  scan.removal_padded = removal_padded_.data();
   scan.nx = nx;
   scan.ny = ny;
   RemovalLists lists{removal_candidates_.data(), lowered_mm_.data(), 0, collide_candidates_.data(),
@@ -1405,10 +1436,16 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
         }
       }
       // Not lowered, as ever, even where the float test put it a hair inside the grid (then it
-      // is in the lowered list, ascending: marked there by a depth of 0).
-      uint32_t* const end = lists.lowered + lists.n_lowered;
-      uint32_t* const at = std::lower_bound(lists.lowered, end, s);
-      if (at != end && *at == s) lists.lowered_mm[at - lists.lowered] = 0;
+      // is in the lowered list, ascending: marked there by a depth of 0). The float u, v differ
+      // from these by a few ulps, so only a surfel within a thousandth of a cell of the grid's
+      // edge can be there.
+      constexpr double kHair = 1e-3;
+      if (ud >= -0.5 - kHair && vd >= -0.5 - kHair && ud <= nx - 0.5 + kHair &&
+          vd <= ny - 0.5 + kHair) {
+        uint32_t* const end = lists.lowered + lists.n_lowered;
+        uint32_t* const at = std::lower_bound(lists.lowered, end, s);
+        if (at != end && *at == s) lists.lowered_mm[at - lists.lowered] = 0;
+      }
       continue;
     }
     // Deeper into the wheel than its rubber: the hub. (The cylinder's gap is >= 0, so only
@@ -1449,9 +1486,12 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     // Displaced normals are not needed inside a step (it works with the design normals); the
     // surfel is listed once, and FlushNormals brings it up to date once however many steps
     // lowered it before (a surfel stays under the wheel for tens of steps, and passes overlap).
-    dirty[dirty_count] = i;
-    dirty_count += !dirty_flag[i];
-    dirty_flag[i] = 1;
+    // A branch, not a branch-free append: the surfels under the wheel were mostly listed by
+    // earlier steps, and the count would chain every iteration through a load.
+    if (!dirty_flag[i]) {
+      dirty_flag[i] = 1;
+      dirty[dirty_count++] = i;
+    }
   }
   dirty_count_ = dirty_count;
   removed = (volume[0] + volume[1]) + (volume[2] + volume[3]);

@@ -205,6 +205,7 @@ class ProcessSimulation {
   std::vector<uint8_t> edge_inside_;
   std::vector<uint32_t> edge_cells_;
   std::vector<float> removal_read_;
+  std::vector<float> removal_padded_;  // removal_read_ with its edge cells repeated (Step)
   double edge_reach_mm_ = 0;  // how far from a free-edge surfel cells are tested: radius + h
   std::vector<int32_t> first_touch_, last_touch_;
   NormalStamps normal_stamp_;
