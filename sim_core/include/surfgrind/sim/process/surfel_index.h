@@ -8,9 +8,10 @@
 // buffers, allocating nothing) once the move exceeds half a cell. A rebuild is O(n), but moves are
 // bounded by the depth ground away, so it is rare (never, on a finishing pass).
 //
-// The index also keeps each surfel's base point and design normal in cell order, structure-of-
-// arrays (24 bytes per surfel): the contact step streams a cell's surfels from there in vector
-// lanes instead of gathering them from the model by id (docs/PERFORMANCE.md).
+// The index also keeps each surfel's base point, design normal and displacement in cell order,
+// structure-of-arrays (28 bytes per surfel): the contact step streams a cell's surfels from there
+// in vector lanes instead of gathering them from the model and the state by id
+// (docs/PERFORMANCE.md).
 //
 // And a bounding-volume hierarchy over the occupied cells (the box of each cell's displaced
 // points as built, grown by the largest move since), for questions about a large region that
