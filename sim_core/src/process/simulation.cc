@@ -657,17 +657,25 @@ struct LocalBuffers {
 // kept. The vector path below computes the same operations in the same order (no FMA), so
 // both keep the same surfels with the same bits. (The index's arrays and the buffers come by
 // value: pointers in a struct behind a reference would be reloaded after every store.)
+// The displaced point of cell-order position k (displacement d) in C: q = R_CW (p_WB + d n_W -
+// p_WC), as every version computes it (ToContactFrame16: sixteen at once).
+inline void ToContactFrame(const SurfelIndex::CellOrder& c, size_t k, float d,
+                           const LocaliseParams& p, float& qx, float& qy, float& qz) {
+  const float* r = p.r_CW;
+  const float vx = (c.p_x[k] + d * c.n_x[k]) - p.p_WC[0];
+  const float vy = (c.p_y[k] + d * c.n_y[k]) - p.p_WC[1];
+  const float vz = (c.p_z[k] + d * c.n_z[k]) - p.p_WC[2];
+  qx = r[0] * vx + r[1] * vy + r[2] * vz;
+  qy = r[3] * vx + r[4] * vy + r[5] * vz;
+  qz = r[6] * vx + r[7] * vy + r[8] * vz;
+}
+
 size_t LocaliseScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
                       const LocaliseParams& p, const LocalBuffers out, size_t n) {
-  const float* r = p.r_CW;
   for (size_t k = begin; k < end; ++k) {
     const float d = c.d[k];
-    const float vx = (c.p_x[k] + d * c.n_x[k]) - p.p_WC[0];
-    const float vy = (c.p_y[k] + d * c.n_y[k]) - p.p_WC[1];
-    const float vz = (c.p_z[k] + d * c.n_z[k]) - p.p_WC[2];
-    const float qx = r[0] * vx + r[1] * vy + r[2] * vz;
-    const float qy = r[3] * vx + r[4] * vy + r[5] * vz;
-    const float qz = r[6] * vx + r[7] * vy + r[8] * vz;
+    float qx, qy, qz;
+    ToContactFrame(c, k, d, p, qx, qy, qz);
     const float cosine = c.n_x[k] * p.z_C[0] + c.n_y[k] * p.z_C[1] + c.n_z[k] * p.z_C[2];
     // No stock (d NaN): nothing to grind. Facing away from the wheel: not under it.
     const bool drop = !std::isfinite(d) | (std::abs(qx) > p.hx) | (std::abs(qy) > p.hy) |
@@ -768,16 +776,41 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 // Sixteen at a time (AVX-512): the same operations in the same order, the kept lanes packed by
 // a compress and stored whole (up to 16 lanes past the count; reads up to 15 past `end`).
-__attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
-    const SurfelIndex::CellOrder c, size_t begin, size_t end, const LocaliseParams& p,
-    const LocalBuffers out, size_t n) {
-  const __m512 r0 = _mm512_set1_ps(p.r_CW[0]), r1 = _mm512_set1_ps(p.r_CW[1]);
-  const __m512 r2 = _mm512_set1_ps(p.r_CW[2]), r3 = _mm512_set1_ps(p.r_CW[3]);
-  const __m512 r4 = _mm512_set1_ps(p.r_CW[4]), r5 = _mm512_set1_ps(p.r_CW[5]);
-  const __m512 r6 = _mm512_set1_ps(p.r_CW[6]), r7 = _mm512_set1_ps(p.r_CW[7]);
-  const __m512 r8 = _mm512_set1_ps(p.r_CW[8]);
-  const __m512 ox = _mm512_set1_ps(p.p_WC[0]), oy = _mm512_set1_ps(p.p_WC[1]);
-  const __m512 oz = _mm512_set1_ps(p.p_WC[2]);
+// The frame of ToContactFrame in sixteen lanes.
+#define SURFGRIND_AVX512 __attribute__((target("avx512f,avx512dq,avx512vl")))
+struct Frame16 {
+  __m512 r[9], o[3];
+};
+SURFGRIND_AVX512 inline __attribute__((always_inline)) Frame16 MakeFrame16(
+    const LocaliseParams& p) {
+  Frame16 f;
+  for (int i = 0; i < 9; ++i) f.r[i] = _mm512_set1_ps(p.r_CW[i]);
+  for (int i = 0; i < 3; ++i) f.o[i] = _mm512_set1_ps(p.p_WC[i]);
+  return f;
+}
+SURFGRIND_AVX512 inline __attribute__((always_inline)) void ToContactFrame16(
+    const SurfelIndex::CellOrder& c, size_t k, __m512 d, const Frame16& f, __m512& qx, __m512& qy,
+    __m512& qz) {
+  const __m512 vx = _mm512_sub_ps(
+      _mm512_add_ps(_mm512_loadu_ps(c.p_x + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_x + k))),
+      f.o[0]);
+  const __m512 vy = _mm512_sub_ps(
+      _mm512_add_ps(_mm512_loadu_ps(c.p_y + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_y + k))),
+      f.o[1]);
+  const __m512 vz = _mm512_sub_ps(
+      _mm512_add_ps(_mm512_loadu_ps(c.p_z + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_z + k))),
+      f.o[2]);
+  qx = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(f.r[0], vx), _mm512_mul_ps(f.r[1], vy)),
+                     _mm512_mul_ps(f.r[2], vz));
+  qy = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(f.r[3], vx), _mm512_mul_ps(f.r[4], vy)),
+                     _mm512_mul_ps(f.r[5], vz));
+  qz = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(f.r[6], vx), _mm512_mul_ps(f.r[7], vy)),
+                     _mm512_mul_ps(f.r[8], vz));
+}
+
+SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c, size_t begin, size_t end,
+                                       const LocaliseParams& p, const LocalBuffers out, size_t n) {
+  const Frame16 frame = MakeFrame16(p);
   const __m512 zx = _mm512_set1_ps(p.z_C[0]), zy = _mm512_set1_ps(p.z_C[1]);
   const __m512 zz = _mm512_set1_ps(p.z_C[2]);
   const __m512 hx = _mm512_set1_ps(p.hx), hy = _mm512_set1_ps(p.hy);
@@ -788,20 +821,10 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) size_t LocaliseAvx512(
     const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(k)), lane);
     const __m512i id = _mm512_loadu_si512(c.id + k);
     const __m512 d = _mm512_loadu_ps(c.d + k);
+    __m512 qx, qy, qz;
+    ToContactFrame16(c, k, d, frame, qx, qy, qz);
     const __m512 nx = _mm512_loadu_ps(c.n_x + k), ny = _mm512_loadu_ps(c.n_y + k);
     const __m512 nz = _mm512_loadu_ps(c.n_z + k);
-    const __m512 vx =
-        _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(c.p_x + k), _mm512_mul_ps(d, nx)), ox);
-    const __m512 vy =
-        _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(c.p_y + k), _mm512_mul_ps(d, ny)), oy);
-    const __m512 vz =
-        _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(c.p_z + k), _mm512_mul_ps(d, nz)), oz);
-    const __m512 qx = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r0, vx), _mm512_mul_ps(r1, vy)),
-                                    _mm512_mul_ps(r2, vz));
-    const __m512 qy = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r3, vx), _mm512_mul_ps(r4, vy)),
-                                    _mm512_mul_ps(r5, vz));
-    const __m512 qz = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r6, vx), _mm512_mul_ps(r7, vy)),
-                                    _mm512_mul_ps(r8, vz));
     const __m512 cosine = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(nx, zx), _mm512_mul_ps(ny, zy)),
                                         _mm512_mul_ps(nz, zz));
     const size_t left = end - k;
@@ -850,14 +873,8 @@ struct WheelBodyParams {
 inline bool WheelBodyKeepScalar(const SurfelIndex::CellOrder& c, size_t k, const WheelBodyParams& w,
                                 float& qx, float& qy, float& qz) {
   const LocaliseParams& p = w.box;
-  const float* r = p.r_CW;
   const float d = c.d[k];
-  const float vx = (c.p_x[k] + d * c.n_x[k]) - p.p_WC[0];
-  const float vy = (c.p_y[k] + d * c.n_y[k]) - p.p_WC[1];
-  const float vz = (c.p_z[k] + d * c.n_z[k]) - p.p_WC[2];
-  qx = r[0] * vx + r[1] * vy + r[2] * vz;
-  qy = r[3] * vx + r[4] * vy + r[5] * vz;
-  qz = r[6] * vx + r[7] * vy + r[8] * vz;
+  ToContactFrame(c, k, d, p, qx, qy, qz);
   const bool inside =
       (std::abs(qx) <= p.hx) & (std::abs(qy) <= p.hy) & (qz >= -p.hz) & (qz <= p.hz_up);
   return std::isfinite(d) & !inside & ((qz + w.approach) - w.c2 * (qx * qx) > w.floor);
@@ -873,17 +890,10 @@ size_t WheelBodyScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
 }
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593, as above
-__attribute__((target("avx512f,avx512dq,avx512vl"))) size_t WheelBodyAvx512(
-    const SurfelIndex::CellOrder c, size_t begin, size_t end, const WheelBodyParams& w,
-    uint32_t* out, size_t n) {
+SURFGRIND_AVX512 size_t WheelBodyAvx512(const SurfelIndex::CellOrder c, size_t begin, size_t end,
+                                        const WheelBodyParams& w, uint32_t* out, size_t n) {
   const LocaliseParams& p = w.box;
-  const __m512 r0 = _mm512_set1_ps(p.r_CW[0]), r1 = _mm512_set1_ps(p.r_CW[1]);
-  const __m512 r2 = _mm512_set1_ps(p.r_CW[2]), r3 = _mm512_set1_ps(p.r_CW[3]);
-  const __m512 r4 = _mm512_set1_ps(p.r_CW[4]), r5 = _mm512_set1_ps(p.r_CW[5]);
-  const __m512 r6 = _mm512_set1_ps(p.r_CW[6]), r7 = _mm512_set1_ps(p.r_CW[7]);
-  const __m512 r8 = _mm512_set1_ps(p.r_CW[8]);
-  const __m512 ox = _mm512_set1_ps(p.p_WC[0]), oy = _mm512_set1_ps(p.p_WC[1]);
-  const __m512 oz = _mm512_set1_ps(p.p_WC[2]);
+  const Frame16 frame = MakeFrame16(p);
   const __m512 hx = _mm512_set1_ps(p.hx), hy = _mm512_set1_ps(p.hy);
   const __m512 lo_z = _mm512_set1_ps(-p.hz), hi_z = _mm512_set1_ps(p.hz_up);
   const __m512 approach = _mm512_set1_ps(w.approach), c2 = _mm512_set1_ps(w.c2);
@@ -891,21 +901,8 @@ __attribute__((target("avx512f,avx512dq,avx512vl"))) size_t WheelBodyAvx512(
   const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   for (size_t k = begin; k < end; k += 16) {
     const __m512 d = _mm512_loadu_ps(c.d + k);
-    const __m512 vx = _mm512_sub_ps(
-        _mm512_add_ps(_mm512_loadu_ps(c.p_x + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_x + k))),
-        ox);
-    const __m512 vy = _mm512_sub_ps(
-        _mm512_add_ps(_mm512_loadu_ps(c.p_y + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_y + k))),
-        oy);
-    const __m512 vz = _mm512_sub_ps(
-        _mm512_add_ps(_mm512_loadu_ps(c.p_z + k), _mm512_mul_ps(d, _mm512_loadu_ps(c.n_z + k))),
-        oz);
-    const __m512 qx = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r0, vx), _mm512_mul_ps(r1, vy)),
-                                    _mm512_mul_ps(r2, vz));
-    const __m512 qy = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r3, vx), _mm512_mul_ps(r4, vy)),
-                                    _mm512_mul_ps(r5, vz));
-    const __m512 qz = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(r6, vx), _mm512_mul_ps(r7, vy)),
-                                    _mm512_mul_ps(r8, vz));
+    __m512 qx, qy, qz;
+    ToContactFrame16(c, k, d, frame, qx, qy, qz);
     const size_t left = end - k;
     __mmask16 valid = left >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << left) - 1);
     valid &= _mm512_cmp_ps_mask(_mm512_abs_ps(d), inf, _CMP_LT_OQ);  // finite
@@ -1110,9 +1107,9 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593, as above
 // Sixteen at a time (AVX-512): the same operations in the same order, packed by compresses.
 // Reads up to 15 lanes past n.
-__attribute__((target("avx512f,avx512dq,avx512vl"))) void ScanRemovalAvx512(
-    const float* xs, const float* ys, const float* zs, const float* cs, size_t n,
-    const RemovalScan& f, RemovalLists& out) {
+SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const float* zs,
+                                        const float* cs, size_t n, const RemovalScan& f,
+                                        RemovalLists& out) {
   const __m512 box_x_lo = _mm512_set1_ps(f.box_x_lo), box_x_hi = _mm512_set1_ps(f.box_x_hi);
   const __m512 box_y_lo = _mm512_set1_ps(f.box_y_lo), box_y_hi = _mm512_set1_ps(f.box_y_hi);
   const __m512 x0 = _mm512_set1_ps(f.x0), y0 = _mm512_set1_ps(f.y0);
