@@ -652,11 +652,6 @@ struct LocalBuffers {
   float *x, *y, *z, *cosine;  // q in C; n_W . z_C
 };
 
-// Appends the kept candidates among cell-order positions [begin, end) at out[n...]; returns
-// the new count. Branch-free: every candidate is written, the count advances only for those
-// kept. The vector path below computes the same operations in the same order (no FMA), so
-// both keep the same surfels with the same bits. (The index's arrays and the buffers come by
-// value: pointers in a struct behind a reference would be reloaded after every store.)
 // The displaced point of cell-order position k (displacement d) in C: q = R_CW (p_WB + d n_W -
 // p_WC), as every version computes it (ToContactFrame16: sixteen at once).
 inline void ToContactFrame(const SurfelIndex::CellOrder& c, size_t k, float d,
@@ -670,6 +665,11 @@ inline void ToContactFrame(const SurfelIndex::CellOrder& c, size_t k, float d,
   qz = r[6] * vx + r[7] * vy + r[8] * vz;
 }
 
+// Appends the kept candidates among cell-order positions [begin, end) at out[n...]; returns
+// the new count. Branch-free: every candidate is written, the count advances only for those
+// kept. The vector path below computes the same operations in the same order (no FMA), so
+// both keep the same surfels with the same bits. (The index's arrays and the buffers come by
+// value: pointers in a struct behind a reference would be reloaded after every store.)
 size_t LocaliseScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
                       const LocaliseParams& p, const LocalBuffers out, size_t n) {
   for (size_t k = begin; k < end; ++k) {
@@ -774,10 +774,9 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
 // bug 105593, fixed in 13).
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-// Sixteen at a time (AVX-512): the same operations in the same order, the kept lanes packed by
-// a compress and stored whole (up to 16 lanes past the count; reads up to 15 past `end`).
-// The frame of ToContactFrame in sixteen lanes.
+// The AVX-512 functions' target (the file is compiled for the baseline).
 #define SURFGRIND_AVX512 __attribute__((target("avx512f,avx512dq,avx512vl")))
+// The frame of ToContactFrame in sixteen lanes.
 struct Frame16 {
   __m512 r[9], o[3];
 };
@@ -808,6 +807,8 @@ SURFGRIND_AVX512 inline __attribute__((always_inline)) void ToContactFrame16(
                      _mm512_mul_ps(f.r[8], vz));
 }
 
+// Sixteen at a time (AVX-512): the same operations in the same order, the kept lanes packed by
+// a compress and stored whole (up to 16 lanes past the count; reads up to 15 past `end`).
 SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c, size_t begin, size_t end,
                                        const LocaliseParams& p, const LocalBuffers out, size_t n) {
   const Frame16 frame = MakeFrame16(p);
