@@ -372,6 +372,18 @@ TEST(Gridding, KrigingGridsThePeakAndVolumeWithinOnePercentToo) {
 
 // --- the whole contact step on the plate pass ---------------------------------------------
 
+// Two 50 x 50 mm plates side by side, sharing the edge x = 50 as two faces of a part do, sampled
+// at spacing_mm (boundary points at half that) under a uniform allowance.
+std::shared_ptr<const WorkpieceModel> TwoPlates(double spacing_mm, double allowance_mm) {
+  NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
+  for (auto& cp : right.control_points) cp.x() += 50;
+  const NurbsPatch a(left, "patches[0]"), b(right, "patches[1]");
+  const SurfacePatch* patches[] = {&a, &b};
+  StockSpec stock;
+  stock.uniform_allowance_mm = allowance_mm;
+  return BuildWorkpieceModel(std::span(patches, 2), {spacing_mm, spacing_mm / 2}, stock);
+}
+
 namespace pass {
 
 struct PassSetup {
@@ -443,13 +455,7 @@ std::shared_ptr<const WorkpieceModel> PassModel(const PassSetup& s) {
     const double e = s.boundary_interval_mm > 0 ? s.boundary_interval_mm : s.spacing_mm / 2;
     return BuildWorkpieceModel(std::span(&p, 1), {s.spacing_mm, e}, stock);
   }
-  NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
-  for (auto& cp : right.control_points) cp.x() += 50;
-  const NurbsPatch a(left, "patches[0]"), b(right, "patches[1]");
-  const SurfacePatch* patches[] = {&a, &b};
-  StockSpec stock;
-  stock.uniform_allowance_mm = 0.2;
-  return BuildWorkpieceModel(std::span(patches, 2), {s.spacing_mm, s.spacing_mm / 2}, stock);
+  return TwoPlates(s.spacing_mm, 0.2);
 }
 
 PassResult RunPass(const PassSetup& s, size_t* allocations = nullptr) {
@@ -999,13 +1005,7 @@ TEST(ProblemRegions, ARegionRunsOnAcrossTheSeamOfTwoPatches) {
   // undercut areas: the rectangle [40, 60] x [20, 30] across the seam, and [80, 90] x [5, 10]
   // on the second plate alone. Two regions, the first of 200 mm^2 centred on (50, 25): the seam
   // must not cut it in two.
-  NurbsSurface left = testing::Plate(50, 50), right = testing::Plate(50, 50);
-  for (auto& cp : right.control_points) cp.x() += 50;
-  const NurbsPatch a(left, "patches[0]"), b(right, "patches[1]");
-  const SurfacePatch* patches[] = {&a, &b};
-  StockSpec stock;
-  stock.uniform_allowance_mm = 0.01;
-  const auto m = BuildWorkpieceModel(std::span(patches, 2), {0.5, 0.25}, stock);
+  const auto m = TwoPlates(0.5, 0.01);
   SurfelState state = MakeSurfelState(*m);
   auto in = [](const Eigen::Vector3f& p, double x0, double x1, double y0, double y1) {
     return p.x() >= x0 && p.x() <= x1 && p.y() >= y0 && p.y() <= y1;
