@@ -162,27 +162,45 @@ inline void AddSlots(const float* p, V8f* acc) {
   }
 }
 
-// One block of points: their coordinates (copied, so that the last lanes of a partial block are
-// zeros) and, per point, its first column, its rows, its window's first accumulator (row j0,
-// the multiple of eight below its first column; -1: the stencil misses the grid) and the first
-// column's place in it.
+// One block of points: their coordinates (the caller's arrays for a whole block of contiguous
+// points, else copied, so that the last lanes of a partial block are zeros) and, per point, its
+// first column, its rows, its window's first accumulator (row j0, the multiple of eight below
+// its first column; -1: the stencil misses the grid) and the first column's place in it.
 struct ScatterBlock {
-  alignas(64) float x[kScatterBlock], y[kScatterBlock], z[kScatterBlock];
+  const float *x = nullptr, *y = nullptr, *z = nullptr;
+  alignas(64) float x_copy[kScatterBlock], y_copy[kScatterBlock], z_copy[kScatterBlock];
   alignas(64) int32_t first_col[kScatterBlock], row0[kScatterBlock], row1[kScatterBlock];
   alignas(64) int32_t window[kScatterBlock], shift[kScatterBlock];
+  alignas(64) float first_colf[kScatterBlock], row0f[kScatterBlock];  // as floats
+
+  // Points [k0, k0 + m) of (xs, ys, zs) with stride `stride`; lanes < L past m read zeros.
+  template <int L>
+  void Points(const float* xs, const float* ys, const float* zs, size_t stride, size_t k0,
+              size_t m) {
+    if (stride == 1 && m == kScatterBlock) {
+      x = xs + k0;
+      y = ys + k0;
+      z = zs + k0;
+      return;
+    }
+    for (size_t l = 0; l < m; ++l) {
+      x_copy[l] = xs[(k0 + l) * stride];
+      y_copy[l] = ys[(k0 + l) * stride];
+      z_copy[l] = zs[(k0 + l) * stride];
+    }
+    for (size_t l = m; l < (m + L - 1) / L * L; ++l) x_copy[l] = y_copy[l] = z_copy[l] = 0;
+    x = x_copy;
+    y = y_copy;
+    z = z_copy;
+  }
 };
 
-// The stencil setup and the weights of points [l, l + L) of a block (V, VI: L float and int
-// lanes), the same operations in the same order for either width: each point's first column
-// and rows, then for each of the eight stencil places (four columns of two rows) its squared
-// distance and weight, the column centres computed as the table has them (x0 + (i + 0.5) dx).
-// A transpose writes each point's values to its staging slots. Marks in `tall` the lanes whose
-// stencil has more than two rows.
+// The stencil setup of points [l, l + L) of a block: each point's first column and rows, its
+// window and the first column's place in it, also as floats for the weights. Returns the points'
+// coordinates and marks in `tall` the lanes whose stencil has more than two rows.
 template <class V, class VI>
-inline void StencilWeights(ScatterBlock& b, size_t l, const ScatterLayout& g, float* slots,
-                           VI& tall) {
-  constexpr int L = sizeof(V) / sizeof(float);
-  V qx, qy, qz;
+inline void StencilSetup(ScatterBlock& b, size_t l, const ScatterLayout& g, V& qx, V& qy, V& qz,
+                         V& isf, V& jf, VI& tall) {
   std::memcpy(&qx, b.x + l, sizeof qx);
   std::memcpy(&qy, b.y + l, sizeof qy);
   std::memcpy(&qz, b.z + l, sizeof qz);
@@ -203,12 +221,29 @@ inline void StencilWeights(ScatterBlock& b, size_t l, const ScatterLayout& g, fl
   const VI window = hits ? js * static_cast<int32_t>(g.stride) + (is0 - s) : VI{} - 1;
   std::memcpy(b.window + l, &window, sizeof window);
   std::memcpy(b.shift + l, &s, sizeof s);
+  jf = __builtin_convertvector(js, V);
+  isf = __builtin_convertvector(is0, V);
+  std::memcpy(b.first_colf + l, &isf, sizeof isf);
+  std::memcpy(b.row0f + l, &jf, sizeof jf);
+  tall |= hits & (je > js + 1);
+}
+
+// The stencil setup and the weights of points [l, l + L) of a block (V, VI: L float and int
+// lanes), the same operations in the same order for either width: each point's first column
+// and rows (StencilSetup), then for each of the eight stencil places (four columns of two rows)
+// its squared distance and weight, the column centres computed as the table has them
+// (x0 + (i + 0.5) dx). A transpose writes each point's values to its staging slots. Marks in
+// `tall` the lanes whose stencil has more than two rows.
+template <class V, class VI>
+inline void StencilWeights(ScatterBlock& b, size_t l, const ScatterLayout& g, float* slots,
+                           VI& tall) {
+  constexpr int L = sizeof(V) / sizeof(float);
+  V qx, qy, qz, isf, jf;
+  StencilSetup<V, VI>(b, l, g, qx, qy, qz, isf, jf, tall);
   // The row centres as the table has them: y0 + (j + 0.5) dy.
-  const V jf = __builtin_convertvector(js, V);
   const V dya = qy - (g.y0 + (jf + 0.5f) * g.dy);
   const V dyb = qy - (g.y0 + ((jf + 1.0f) + 0.5f) * g.dy);
   const V dya2 = dya * dya, dyb2 = dyb * dyb;
-  const V isf = __builtin_convertvector(is0, V);
   V w[8], wz[8];  // place c + 4 r: column is + c of row j0 + r
   for (int c = 0; c < 4; ++c) {
     const V ddx = qx - (g.x0 + ((isf + static_cast<float>(c)) + 0.5f) * g.dx);
@@ -229,7 +264,6 @@ inline void StencilWeights(ScatterBlock& b, size_t l, const ScatterLayout& g, fl
     TransposeToSlots16(w, slots + l * kSlotsPerPoint * kSlot, 0);
     TransposeToSlots16(wz, slots + l * kSlotsPerPoint * kSlot, 2);
   }
-  tall |= hits & (je > js + 1);
 }
 
 // A block with a stencil of three rows or more (the radius reaches past two row pitches): point
@@ -377,12 +411,7 @@ inline void ScatterNarrowT(const float* xs, const float* ys, const float* zs, si
   WindowAcc<L> acc;
   for (size_t k0 = 0; k0 < n; k0 += kScatterBlock) {
     const size_t m = n - k0 < kScatterBlock ? n - k0 : kScatterBlock;
-    for (size_t l = 0; l < m; ++l) {
-      b.x[l] = xs[(k0 + l) * stride];
-      b.y[l] = ys[(k0 + l) * stride];
-      b.z[l] = zs[(k0 + l) * stride];
-    }
-    for (size_t l = m; l < (m + L - 1) / L * L; ++l) b.x[l] = b.y[l] = b.z[l] = 0;  // unused
+    b.Points<L>(xs, ys, zs, stride, k0, m);
     VI tall{};  // any stencil of more than two rows in the block
     for (size_t l = 0; l < m; l += L) StencilWeights<V, VI>(b, l, g, slots, tall);
     bool any_tall = false;
