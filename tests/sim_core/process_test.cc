@@ -7,6 +7,7 @@
 
 #include <bit>
 #include <cmath>
+#include <cstdio>
 #include <random>
 
 #include "sim_core/test_shapes.h"
@@ -208,30 +209,36 @@ TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder
 
 namespace {
 
-// Shepard by definition: every point against every cell, the distance test in float as the
-// gridding makes it (a point exactly on the radius belongs to it or not by that rounding), the
-// sums in double. Returns heights (NaN where masked).
-std::vector<double> ShepardBruteForce(const std::vector<Eigen::Vector3f>& pts, const ContactGrid& g,
-                                      float r) {
-  std::vector<double> h(static_cast<size_t>(g.nx) * g.ny, NAN);
-  const float x0 = static_cast<float>(g.x0_mm), y0 = static_cast<float>(g.y0_mm);
-  const float dx = static_cast<float>(g.dx_mm), dy = static_cast<float>(g.dy_mm);
+// Shepard by definition: every point against every cell, in double. A point within a
+// millionth of the radius of a cell's centre belongs to it or not by the gridding's float
+// rounding, and with the cut-off its weight is 1 / r^2, not small: such cells are ambiguous and
+// left out of the comparison. Returns heights (NaN where masked) and the ambiguous cells.
+struct ShepardTruth {
+  std::vector<double> height;
+  std::vector<uint8_t> ambiguous;
+};
+ShepardTruth ShepardBruteForce(const std::vector<Eigen::Vector3f>& pts, const ContactGrid& g,
+                               double r) {
+  ShepardTruth t;
+  t.height.assign(static_cast<size_t>(g.nx) * g.ny, NAN);
+  t.ambiguous.assign(t.height.size(), 0);
   for (int j = 0; j < g.ny; ++j) {
     for (int i = 0; i < g.nx; ++i) {
-      const float cx = x0 + (static_cast<float>(i) + 0.5f) * dx;
-      const float cy = y0 + (static_cast<float>(j) + 0.5f) * dy;
+      const double cx = g.x0_mm + (i + 0.5) * g.dx_mm, cy = g.y0_mm + (j + 0.5) * g.dy_mm;
+      const size_t c = i + static_cast<size_t>(g.nx) * j;
       double ws = 0, zs = 0;
       for (const Eigen::Vector3f& q : pts) {
-        const float ddx = q.x() - cx, ddy = q.y() - cy, d2 = ddx * ddx + ddy * ddy;
-        if (!(d2 <= r * r)) continue;
-        const double w = 1.0 / (d2 + 1e-12);
+        const double ddx = q.x() - cx, ddy = q.y() - cy, d = std::sqrt(ddx * ddx + ddy * ddy);
+        if (std::abs(d - r) <= 1e-6 * r) t.ambiguous[c] = 1;
+        if (!(d <= r)) continue;
+        const double w = 1.0 / (d * d + 1e-12);
         ws += w;
         zs += w * q.z();
       }
-      if (ws > 0) h[i + static_cast<size_t>(g.nx) * j] = zs / ws;
+      if (ws > 0) t.height[c] = zs / ws;
     }
   }
-  return h;
+  return t;
 }
 
 }  // namespace
@@ -267,25 +274,37 @@ TEST(Gridding, ShepardScatterMatchesTheDefinitionOnNarrowWideAndTallStencils) {
     g.dy_mm = 14.0 / c.ny;
     g.x0_mm = -8;
     g.y0_mm = -7;
-    const std::vector<double> truth = ShepardBruteForce(pts, g, static_cast<float>(c.radius_mm));
+    const ShepardTruth t = ShepardBruteForce(pts, g, static_cast<float>(c.radius_mm));
+    const std::vector<double>& truth = t.height;
     std::vector<float> height(truth.size()), height_soa(truth.size());
     std::vector<uint8_t> mask(truth.size()), mask_soa(truth.size());
     GriddingScratch scratch;
     GridPoints(pts, g, {Gridding::kShepard, c.radius_mm}, scratch, height, mask);
     GridPoints(x, y, zz, g, {Gridding::kShepard, c.radius_mm}, scratch, height_soa, mask_soa);
-    int covered = 0;
+    int covered = 0, ambiguous = 0;
+    double worst = 0;
     for (size_t k = 0; k < truth.size(); ++k) {
-      ASSERT_EQ(mask[k], std::isnan(truth[k]) ? 0 : 1) << c.why << ", cell " << k;
-      // Float sums of a few terms against double ones: a few ulps of 0.3 mm.
-      if (mask[k]) {
-        ASSERT_NEAR(height[k], truth[k], 1e-6) << c.why << ", cell " << k;
-        ++covered;
-      }
       // Both layouts run the same arithmetic in the same order.
       ASSERT_EQ(mask_soa[k], mask[k]);
       ASSERT_EQ(height_soa[k], height[k]);
+      if (t.ambiguous[k]) {
+        ++ambiguous;
+        continue;
+      }
+      ASSERT_EQ(mask[k], std::isnan(truth[k]) ? 0 : 1) << c.why << ", cell " << k;
+      // Float distances and sums against double ones. A point at d from a centre weighs
+      // 1 / d^2 to a relative 2 e / d for a float error e of about 1e-6 mm at these
+      // coordinates, so the height is good to about 1e-5 mm (a misplaced or missing point is
+      // off by 1e-3 to 1e-1 mm).
+      if (mask[k]) {
+        ASSERT_NEAR(height[k], truth[k], 1e-5) << c.why << ", cell " << k;
+        worst = std::max(worst, std::abs(height[k] - truth[k]));
+        ++covered;
+      }
     }
+    std::printf("%s: worst height error %.2g mm, %d ambiguous cells\n", c.why, worst, ambiguous);
     EXPECT_GT(covered, static_cast<int>(truth.size() / 4)) << c.why;
+    EXPECT_LT(ambiguous, static_cast<int>(truth.size() / 100)) << c.why;
     // So do the baseline, AVX2 and AVX-512 versions (those this CPU has): the same bits.
     for (VectorIsa cap : {VectorIsa::kBaseline, VectorIsa::kAvx2, VectorIsa::kAvx512}) {
       const VectorIsa before = LimitVectorIsa(cap);

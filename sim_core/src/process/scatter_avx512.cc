@@ -23,19 +23,18 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
                         const ScatterLayout& g, float* wsum, float* zsum, float* slots) {
   ScatterBlock b;
   const size_t row = g.stride;
-  // Lane 2 q + p: stencil place q (column q mod 4 of row q / 4) of the pair's point p.
-  alignas(64) float column[16], stencil_row[16];
+  // Lane 2 q + p: stencil place q (column c = q mod 4 of row r = q / 4) of the pair's point p,
+  // c dx and r dy as StencilWeights computes them.
+  alignas(64) float column_dx[16], row_dy[16];
   alignas(64) int32_t twice_lane[16];
   for (int lane = 0; lane < 16; ++lane) {
-    column[lane] = static_cast<float>((lane >> 1) & 3);
-    stencil_row[lane] = static_cast<float>(lane >> 3);
+    column_dx[lane] = static_cast<float>((lane >> 1) & 3) * g.dx;
+    row_dy[lane] = lane >> 3 ? g.dy : 0.0f;
     twice_lane[lane] = 2 * lane;
   }
-  const __m512 col = _mm512_load_ps(column), srow = _mm512_load_ps(stencil_row);
+  const __m512 col_dx = _mm512_load_ps(column_dx), row_dy_v = _mm512_load_ps(row_dy);
   const __m512i twice = _mm512_load_si512(twice_lane);
-  const __m512 x0 = _mm512_set1_ps(g.x0), y0 = _mm512_set1_ps(g.y0);
-  const __m512 dx = _mm512_set1_ps(g.dx), dy = _mm512_set1_ps(g.dy);
-  const __m512 half = _mm512_set1_ps(0.5f), r2 = _mm512_set1_ps(g.r2);
+  const __m512 r2 = _mm512_set1_ps(g.r2);
   const __m512 floor = _mm512_set1_ps(kShepardFloorMm2), one = _mm512_set1_ps(1.0f);
   const __m512i eight = _mm512_set1_epi32(8);
   int32_t at = -1, at_row = -1, at_col = 0;
@@ -45,8 +44,8 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
     b.Points<16>(xs, ys, zs, stride, k0, m);
     V16i tall{};
     for (size_t l = 0; l < m; l += 16) {
-      V16f qx, qy, qz, isf, jf;
-      StencilSetup<V16f, V16i>(b, l, g, qx, qy, qz, isf, jf, tall);
+      V16f ex, ey, qz;
+      StencilSetup<V16f, V16i>(b, l, g, ex, ey, qz, tall);
     }
     bool any_tall = false;
     for (int q = 0; q < 16; ++q) any_tall |= tall[q] != 0;
@@ -60,13 +59,9 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
     }
     for (size_t l = 0; l < m; l += 2) {
       // The weights of points l and l + 1, as StencilWeights computes them.
-      const __m512 qx = BroadcastPair(b.x + l), qy = BroadcastPair(b.y + l);
+      const __m512 ex = BroadcastPair(b.ex + l), ey = BroadcastPair(b.ey + l);
       const __m512 qz = BroadcastPair(b.z + l);
-      const __m512 isf = BroadcastPair(b.first_colf + l), jf = BroadcastPair(b.row0f + l);
-      const __m512 ddx = _mm512_sub_ps(
-          qx, _mm512_add_ps(x0, _mm512_mul_ps(_mm512_add_ps(_mm512_add_ps(isf, col), half), dx)));
-      const __m512 ddy = _mm512_sub_ps(
-          qy, _mm512_add_ps(y0, _mm512_mul_ps(_mm512_add_ps(_mm512_add_ps(jf, srow), half), dy)));
+      const __m512 ddx = _mm512_sub_ps(ex, col_dx), ddy = _mm512_sub_ps(ey, row_dy_v);
       const __m512 d2 = _mm512_add_ps(_mm512_mul_ps(ddx, ddx), _mm512_mul_ps(ddy, ddy));
       const __mmask16 in = _mm512_cmp_ps_mask(d2, r2, _CMP_LE_OQ);
       const __m512 w = _mm512_maskz_div_ps(in, one, _mm512_add_ps(d2, floor));

@@ -171,7 +171,8 @@ struct ScatterBlock {
   alignas(64) float x_copy[kScatterBlock], y_copy[kScatterBlock], z_copy[kScatterBlock];
   alignas(64) int32_t first_col[kScatterBlock], row0[kScatterBlock], row1[kScatterBlock];
   alignas(64) int32_t window[kScatterBlock], shift[kScatterBlock];
-  alignas(64) float first_colf[kScatterBlock], row0f[kScatterBlock];  // as floats
+  // The point's offsets from the centre of its stencil's first column and first row.
+  alignas(64) float ex[kScatterBlock], ey[kScatterBlock];
 
   // Points [k0, k0 + m) of (xs, ys, zs) with stride `stride`; lanes < L past m read zeros.
   template <int L>
@@ -196,11 +197,13 @@ struct ScatterBlock {
 };
 
 // The stencil setup of points [l, l + L) of a block: each point's first column and rows, its
-// window and the first column's place in it, also as floats for the weights. Returns the points'
-// coordinates and marks in `tall` the lanes whose stencil has more than two rows.
+// window and the first column's place in it, and its offsets (ex, ey) from the centre of its
+// stencil's first cell (the centres as the table has them, x0 + (i + 0.5) dx). Marks in `tall`
+// the lanes whose stencil has more than two rows.
 template <class V, class VI>
-inline void StencilSetup(ScatterBlock& b, size_t l, const ScatterLayout& g, V& qx, V& qy, V& qz,
-                         V& isf, V& jf, VI& tall) {
+inline void StencilSetup(ScatterBlock& b, size_t l, const ScatterLayout& g, V& ex, V& ey, V& qz,
+                         VI& tall) {
+  V qx, qy;
   std::memcpy(&qx, b.x + l, sizeof qx);
   std::memcpy(&qy, b.y + l, sizeof qy);
   std::memcpy(&qz, b.z + l, sizeof qz);
@@ -221,32 +224,30 @@ inline void StencilSetup(ScatterBlock& b, size_t l, const ScatterLayout& g, V& q
   const VI window = hits ? js * static_cast<int32_t>(g.stride) + (is0 - s) : VI{} - 1;
   std::memcpy(b.window + l, &window, sizeof window);
   std::memcpy(b.shift + l, &s, sizeof s);
-  jf = __builtin_convertvector(js, V);
-  isf = __builtin_convertvector(is0, V);
-  std::memcpy(b.first_colf + l, &isf, sizeof isf);
-  std::memcpy(b.row0f + l, &jf, sizeof jf);
+  ex = qx - (g.x0 + (__builtin_convertvector(is0, V) + 0.5f) * g.dx);
+  ey = qy - (g.y0 + (__builtin_convertvector(js, V) + 0.5f) * g.dy);
+  std::memcpy(b.ex + l, &ex, sizeof ex);
+  std::memcpy(b.ey + l, &ey, sizeof ey);
   tall |= hits & (je > js + 1);
 }
 
 // The stencil setup and the weights of points [l, l + L) of a block (V, VI: L float and int
 // lanes), the same operations in the same order for either width: each point's first column
-// and rows (StencilSetup), then for each of the eight stencil places (four columns of two rows)
-// its squared distance and weight, the column centres computed as the table has them
-// (x0 + (i + 0.5) dx). A transpose writes each point's values to its staging slots. Marks in
-// `tall` the lanes whose stencil has more than two rows.
+// and rows (StencilSetup), then for each of the eight stencil places (column c, row r) its
+// squared distance from the offsets, (ex - c dx)^2 + (ey - r dy)^2, and its weight. A transpose
+// writes each point's values to its staging slots. Marks in `tall` the lanes whose stencil has
+// more than two rows.
 template <class V, class VI>
 inline void StencilWeights(ScatterBlock& b, size_t l, const ScatterLayout& g, float* slots,
                            VI& tall) {
   constexpr int L = sizeof(V) / sizeof(float);
-  V qx, qy, qz, isf, jf;
-  StencilSetup<V, VI>(b, l, g, qx, qy, qz, isf, jf, tall);
-  // The row centres as the table has them: y0 + (j + 0.5) dy.
-  const V dya = qy - (g.y0 + (jf + 0.5f) * g.dy);
-  const V dyb = qy - (g.y0 + ((jf + 1.0f) + 0.5f) * g.dy);
-  const V dya2 = dya * dya, dyb2 = dyb * dyb;
+  V ex, ey, qz;
+  StencilSetup<V, VI>(b, l, g, ex, ey, qz, tall);
+  const V dyb = ey - g.dy;
+  const V dya2 = ey * ey, dyb2 = dyb * dyb;
   V w[8], wz[8];  // place c + 4 r: column is + c of row j0 + r
   for (int c = 0; c < 4; ++c) {
-    const V ddx = qx - (g.x0 + ((isf + static_cast<float>(c)) + 0.5f) * g.dx);
+    const V ddx = ex - static_cast<float>(c) * g.dx;
     const V ddx2 = ddx * ddx;
     for (int r = 0; r < 2; ++r) {
       const V d2 = ddx2 + (r == 0 ? dya2 : dyb2);
