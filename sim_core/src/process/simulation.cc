@@ -343,7 +343,6 @@ const float* ProcessSimulation::RemovalForReading() {
 void ProcessSimulation::GrowLocal(size_t count) {
   // Every candidate is written before the filter decides, so the buffers hold all candidates.
   for (auto* v : {&local_x_, &local_y_, &local_z_, &local_cos_}) v->resize(count);
-  local_.resize(count);
   local_pos_.resize(count);
   removal_candidates_.resize(count);
   lowered_mm_.resize(count);
@@ -648,7 +647,7 @@ struct LocaliseParams {
   float hx, hy, hz, hz_up;
 };
 struct LocalBuffers {
-  uint32_t *id, *pos;         // the surfel's id, and its position in the index's cell order
+  uint32_t* pos;              // the surfel's position in the index's cell order (its id: c.id)
   float *x, *y, *z, *cosine;  // q in C; n_W . z_C
 };
 
@@ -680,7 +679,6 @@ size_t LocaliseScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
     // No stock (d NaN): nothing to grind. Facing away from the wheel: not under it.
     const bool drop = !std::isfinite(d) | (std::abs(qx) > p.hx) | (std::abs(qy) > p.hy) |
                       (qz < -p.hz) | (qz > p.hz_up) | (cosine < 0.2f);
-    out.id[n] = c.id[k];
     out.pos[n] = static_cast<uint32_t>(k);
     out.x[n] = qx;
     out.y[n] = qy;
@@ -727,7 +725,6 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
   const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
   for (size_t k = begin; k < end; k += 8) {
     const __m256i pos = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(k)), lane);
-    const __m256i id = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(c.id + k));
     const __m256 d = _mm256_loadu_ps(c.d + k);
     const __m256 nx = _mm256_loadu_ps(c.n_x + k), ny = _mm256_loadu_ps(c.n_y + k);
     const __m256 nz = _mm256_loadu_ps(c.n_z + k);
@@ -757,8 +754,6 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
     const int mask = _mm256_movemask_ps(keep);
     const __m256i perm =
         _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(&kPackTable[mask])));
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.id + n),
-                        _mm256_permutevar8x32_epi32(id, perm));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.pos + n),
                         _mm256_permutevar8x32_epi32(pos, perm));
     _mm256_storeu_ps(out.x + n, _mm256_permutevar8x32_ps(qx, perm));
@@ -820,7 +815,6 @@ SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c, size_t be
   const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   for (size_t k = begin; k < end; k += 16) {
     const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(k)), lane);
-    const __m512i id = _mm512_loadu_si512(c.id + k);
     const __m512 d = _mm512_loadu_ps(c.d + k);
     __m512 qx, qy, qz;
     ToContactFrame16(c, k, d, frame, qx, qy, qz);
@@ -836,7 +830,6 @@ SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c, size_t be
     keep &= _mm512_cmp_ps_mask(qz, lo_z, _CMP_NLT_UQ);
     keep &= _mm512_cmp_ps_mask(qz, hi_z, _CMP_NGT_UQ);
     keep &= _mm512_cmp_ps_mask(cosine, min_cos, _CMP_NLT_UQ);
-    _mm512_storeu_si512(out.id + n, _mm512_maskz_compress_epi32(keep, id));
     _mm512_storeu_si512(out.pos + n, _mm512_maskz_compress_epi32(keep, pos));
     _mm512_storeu_ps(out.x + n, _mm512_maskz_compress_ps(keep, qx));
     _mm512_storeu_ps(out.y + n, _mm512_maskz_compress_ps(keep, qy));
@@ -1286,9 +1279,9 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   index_.ForEachCandidateRange(centre_W - half_W, centre_W + half_W, [&](size_t begin, size_t end) {
     // The vector paths write up to 16 lanes past the count (and the scan reads that far).
     const size_t need = n + (end - begin) + 16;
-    if (need > local_.size()) GrowLocal(need);  // first steps only
-    const LocalBuffers buffers{local_.data(),   local_pos_.data(), local_x_.data(),
-                               local_y_.data(), local_z_.data(),   local_cos_.data()};
+    if (need > local_pos_.size()) GrowLocal(need);  // first steps only
+    const LocalBuffers buffers{local_pos_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
+                               local_cos_.data()};
     n = Localise(cells_in_order, begin, end, lp, buffers, n);
   });
   out.surfels = static_cast<int>(n);
@@ -1455,8 +1448,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   }
   // Lowering, in position order. Local pointers: the uint8_t stores below may alias anything
   // reached through `this`.
-  const uint32_t* lid = local_.data();
-  const uint32_t* lpos = local_pos_.data();  // in the cell order read above
+  const uint32_t* cell_id = cells_in_order.id;  // the id of each cell-order position
+  const uint32_t* lpos = local_pos_.data();     // in the cell order read above
   float* d_cell = index_.cell_d();
   const float* area = model_.area_mm2.data();
   float* d_state = state_.d_mm.data();
@@ -1473,10 +1466,11 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   for (size_t c = 0; c < lists.n_lowered; ++c) {
     const float dd = lists.lowered_mm[c];
     if (!(dd > 0)) continue;  // off the grid after all (above)
-    const uint32_t i = lid[lists.lowered[c]];
+    const uint32_t at = lpos[lists.lowered[c]];
+    const uint32_t i = cell_id[at];
     const float d_new = d_state[i] - dd;
     d_state[i] = d_new;
-    d_cell[lpos[lists.lowered[c]]] = d_new;
+    d_cell[at] = d_new;
     volume[c & 3] += static_cast<double>(dd) * area[i];
     moved = std::max(moved, static_cast<double>(d_build[i]) - d_new);
     if (first_touch[i] < 0) first_touch[i] = index;

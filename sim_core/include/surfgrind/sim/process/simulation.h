@@ -175,8 +175,9 @@ class ProcessSimulation {
   double removed_mm3_ = 0, time_s_ = 0;
   double last_approach_mm_ = 0;
   // Scratch, sized once.
-  std::vector<uint32_t> local_, normal_scratch_;  // local_: ids of the surfels under the wheel
-  std::vector<uint32_t> local_pos_;               // and their positions in the index's cell order
+  std::vector<uint32_t> normal_scratch_;
+  // The surfels under the wheel: their positions in the index's cell order (there, their ids).
+  std::vector<uint32_t> local_pos_;
   // Their displaced points in C and n_W . z_C, structure-of-arrays (the step streams them).
   std::vector<float> local_x_, local_y_, local_z_, local_cos_;
   // The removal's lists (positions in local_*): the surfels it lowers and by how much (mm,
