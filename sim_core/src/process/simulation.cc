@@ -918,10 +918,9 @@ SURFGRIND_AVX512 size_t WheelBodyAvx512(const SurfelIndex::CellOrder c, size_t b
 // --- Removal ----------------------------------------------------------------------------
 
 // removal[c] = k p[c] where p[c] > 0, else 0 (the product in double, as the general power law
-// has it), four cells at a time (GCC 12 left the plain loop scalar).
-__attribute__((target_clones("avx2", "default"))) void RemovalLinear(const float* __restrict p,
-                                                                     size_t n, double k,
-                                                                     float* __restrict removal) {
+// has it), in lanes (GCC 12 left the plain loop scalar); every version gives the same bits.
+__attribute__((target_clones("avx2", "default"))) void RemovalLinearLanes(
+    const float* __restrict p, size_t n, double k, float* __restrict removal) {
   using V4d = double __attribute__((vector_size(32)));
   using V4l = int64_t __attribute__((vector_size(32)));
   size_t c = 0;
@@ -937,6 +936,36 @@ __attribute__((target_clones("avx2", "default"))) void RemovalLinear(const float
   for (; c < n; ++c) {
     const double pc = p[c];
     removal[c] = pc > 0 ? static_cast<float>(k * pc) : 0.0f;
+  }
+}
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593, as above
+SURFGRIND_AVX512 void RemovalLinearAvx512(const float* __restrict p, size_t n, double k,
+                                          float* __restrict removal) {
+  const __m512d kk = _mm512_set1_pd(k);
+  const __m512 zero = _mm512_setzero_ps();
+  size_t c = 0;
+  for (; c + 16 <= n; c += 16) {
+    const __m512 pc = _mm512_loadu_ps(p + c);
+    const __mmask16 pos = _mm512_cmp_ps_mask(pc, zero, _CMP_GT_OQ);
+    const __m256 lo =
+        _mm512_cvtpd_ps(_mm512_mul_pd(kk, _mm512_cvtps_pd(_mm512_castps512_ps256(pc))));
+    const __m256 hi = _mm512_cvtpd_ps(_mm512_mul_pd(
+        kk, _mm512_cvtps_pd(_mm512_castps512_ps256(_mm512_shuffle_f32x4(pc, pc, 0xee)))));
+    const __m512 r = _mm512_insertf32x8(_mm512_insertf32x8(zero, lo, 0), hi, 1);
+    _mm512_storeu_ps(removal + c, _mm512_maskz_mov_ps(pos, r));
+  }
+  for (; c < n; ++c) {
+    const double pc = p[c];
+    removal[c] = pc > 0 ? static_cast<float>(k * pc) : 0.0f;
+  }
+}
+#pragma GCC diagnostic pop
+void RemovalLinear(const float* p, size_t n, double k, float* removal) {
+  if (VectorIsaInUse() == VectorIsa::kAvx512) {
+    RemovalLinearAvx512(p, n, k, removal);
+  } else {
+    RemovalLinearLanes(p, n, k, removal);
   }
 }
 
