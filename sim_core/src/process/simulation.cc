@@ -345,6 +345,7 @@ void ProcessSimulation::GrowLocal(size_t count) {
   for (auto* v : {&local_x_, &local_y_, &local_z_, &local_cos_}) v->resize(count);
   local_pos_.resize(count);
   removal_candidates_.resize(count);
+  lowered_at_.resize(count);
   lowered_mm_.resize(count);
   collide_candidates_.resize(count);
 }
@@ -985,10 +986,12 @@ struct RemovalScan {
   // two columns of a row pair as one 64-bit lane, with no clamping).
   const float* removal_padded;
   int nx, ny;
+  const uint32_t* local_pos;  // each local surfel's position in the index's cell order
 };
 struct RemovalLists {
-  uint32_t* lowered;  // positions of the surfels to lower, ascending
-  float* lowered_mm;  // and how far, along their design normal
+  uint32_t* lowered;     // positions of the surfels to lower, ascending
+  uint32_t* lowered_at;  // their positions in the index's cell order
+  float* lowered_mm;     // and how far, along their design normal
   size_t n_lowered;
   uint32_t* collide;  // positions of the surfels that may collide, ascending
   size_t n_collide;
@@ -1022,6 +1025,7 @@ inline void ScanOne(const RemovalScan& f, uint32_t s, float qx, float qy, float 
   if (!(dh > 0)) return;
   // The depth is along the contact normal; the surfel moves along its design normal.
   out.lowered[out.n_lowered] = s;
+  out.lowered_at[out.n_lowered] = f.local_pos[s];
   out.lowered_mm[out.n_lowered] = dh / std::max(0.2f, cosine);
   ++out.n_lowered;
 }
@@ -1121,6 +1125,9 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
     const __m256i pos = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(s)), lane);
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.lowered + out.n_lowered),
                         _mm256_permutevar8x32_epi32(pos, perm));
+    const __m256i cell_pos = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(f.local_pos + s));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.lowered_at + out.n_lowered),
+                        _mm256_permutevar8x32_epi32(cell_pos, perm));
     _mm256_storeu_ps(out.lowered_mm + out.n_lowered, _mm256_permutevar8x32_ps(dd, perm));
     out.n_lowered += static_cast<size_t>(__builtin_popcount(static_cast<unsigned>(low_mask)));
   }
@@ -1217,6 +1224,8 @@ SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const 
     const __m512 dd = _mm512_div_ps(dh, _mm512_max_ps(_mm512_loadu_ps(cs + s), min_cos));
     const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(s)), lane);
     _mm512_storeu_si512(out.lowered + out.n_lowered, _mm512_maskz_compress_epi32(low, pos));
+    _mm512_storeu_si512(out.lowered_at + out.n_lowered,
+                        _mm512_maskz_compress_epi32(low, _mm512_loadu_si512(f.local_pos + s)));
     _mm512_storeu_ps(out.lowered_mm + out.n_lowered, _mm512_maskz_compress_ps(low, dd));
     out.n_lowered += static_cast<size_t>(__builtin_popcount(low));
   }
@@ -1422,8 +1431,10 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   scan.removal_padded = removal_padded_.data();
   scan.nx = nx;
   scan.ny = ny;
-  RemovalLists lists{removal_candidates_.data(), lowered_mm_.data(), 0, collide_candidates_.data(),
-                     0};
+  scan.local_pos = local_pos_.data();
+  RemovalLists lists{removal_candidates_.data(), lowered_at_.data(),
+                     lowered_mm_.data(),         0,
+                     collide_candidates_.data(), 0};
   const float* lx = local_x_.data();
   const float* ly = local_y_.data();
   const float* lz = local_z_.data();
@@ -1478,7 +1489,6 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   // Lowering, in position order. Local pointers: the uint8_t stores below may alias anything
   // reached through `this`.
   const uint32_t* cell_id = cells_in_order.id;  // the id of each cell-order position
-  const uint32_t* lpos = local_pos_.data();     // in the cell order read above
   float* d_cell = index_.cell_d();
   const float* area = model_.area_mm2.data();
   float* d_state = state_.d_mm.data();
@@ -1495,23 +1505,25 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   for (size_t c = 0; c < lists.n_lowered; ++c) {
     const float dd = lists.lowered_mm[c];
     if (!(dd > 0)) continue;  // off the grid after all (above)
-    const uint32_t at = lpos[lists.lowered[c]];
+    const uint32_t at = lists.lowered_at[c];
     const uint32_t i = cell_id[at];
     const float d_new = d_state[i] - dd;
     d_state[i] = d_new;
     d_cell[at] = d_new;
     volume[c & 3] += static_cast<double>(dd) * area[i];
     moved = std::max(moved, static_cast<double>(d_build[i]) - d_new);
-    if (first_touch[i] < 0) first_touch[i] = index;
     last_touch[i] = index;
     // Displaced normals are not needed inside a step (it works with the design normals); the
     // surfel is listed once, and FlushNormals brings it up to date once however many steps
     // lowered it before (a surfel stays under the wheel for tens of steps, and passes overlap).
     // A branch, not a branch-free append: the surfels under the wheel were mostly listed by
-    // earlier steps, and the count would chain every iteration through a load.
+    // earlier steps, and the count would chain every iteration through a load. A listed surfel
+    // was lowered since the last flush, so its first touch is set: only an unlisted one can be
+    // touched for the first time.
     if (!dirty_flag[i]) {
       dirty_flag[i] = 1;
       dirty[dirty_count++] = i;
+      if (first_touch[i] < 0) first_touch[i] = index;
     }
   }
   dirty_count_ = dirty_count;

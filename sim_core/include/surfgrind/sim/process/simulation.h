@@ -183,6 +183,7 @@ class ProcessSimulation {
   // The removal's lists (positions in local_*): the surfels it lowers and by how much (mm,
   // along the design normal), and those that may collide.
   std::vector<uint32_t> removal_candidates_, collide_candidates_;
+  std::vector<uint32_t> lowered_at_;  // the lowered surfels' positions in the cell order
   std::vector<float> lowered_mm_;
   GriddingScratch gridding_;
   std::vector<float> height_, pressure_, removal_;
