@@ -33,6 +33,9 @@ target_compile_options(surfgrind_sim_core PRIVATE -fopenmp-simd)
 # baseline in simulation.cc and for AVX2 and AVX-512 in their own files, picked at run time. All
 # three must give the same bits, and AVX-512 brings FMA, which GCC would contract a * b + c into.
 set_source_files_properties(src/process/simulation.cc PROPERTIES COMPILE_OPTIONS -ffp-contract=off)
+# The Winkler passes' AVX-512 clones likewise (src/contact/contact_solver.cc).
+set_source_files_properties(src/contact/contact_solver.cc PROPERTIES COMPILE_OPTIONS
+  -ffp-contract=off)
 set_source_files_properties(src/process/scatter_avx2.cc PROPERTIES COMPILE_OPTIONS
   "-mavx2;-ffp-contract=off")
 set_source_files_properties(src/process/scatter_avx512.cc PROPERTIES COMPILE_OPTIONS

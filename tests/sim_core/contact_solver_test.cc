@@ -3,9 +3,12 @@
 // shared/notes/process-models.md section 2.5.
 #include "surfgrind/sim/contact/contact_solver.h"
 
+#include "surfgrind/sim/vector_isa.h"
+
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <bit>
 #include <cmath>
 #include <cstdlib>
 #include <limits>
@@ -414,6 +417,60 @@ TEST(ContactSolver, WinklerCylinderOnAFlatMatchesTheClosedForm) {
           EXPECT_EQ(pc, 0) << "x " << x;
         }
       }
+    }
+  }
+}
+
+TEST(ContactSolver, WinklerGivesTheSameBitsUnderEveryVectorCap) {
+  // The Winkler passes have an AVX-512 version (eight lanes) and one in four-lane halves for
+  // the others; both add the same cells in the same order. A rough, partly masked field on a
+  // grid whose size is no multiple of eight (the tails), warm-started force-controlled solves.
+  WheelSpec w;
+  w.model = ContactModel::kWinkler;
+  ContactGrid g;
+  g.nx = 61;
+  g.ny = 23;
+  g.dx_mm = 0.2;
+  g.dy_mm = w.width_mm / g.ny;
+  g.x0_mm = -0.5 * g.nx * g.dx_mm;
+  g.y0_mm = -0.5 * w.width_mm;
+  std::vector<float> h(static_cast<size_t>(g.nx) * g.ny);
+  std::vector<uint8_t> mask(h.size());
+  uint32_t state = 12345;
+  auto next = [&] { return (state = state * 1664525u + 1013904223u) >> 8; };
+  for (size_t c = 0; c < h.size(); ++c) {
+    h[c] = 0.05f * static_cast<float>(next() % 1000) / 1000.0f;
+    mask[c] = next() % 7 != 0;
+  }
+  struct Run {
+    std::vector<float> p;
+    std::vector<double> force, approach;
+  };
+  auto run = [&](VectorIsa cap) {
+    const VectorIsa before = LimitVectorIsa(cap);
+    Run r;
+    r.p.resize(h.size());
+    ContactSolver solver(w, g);
+    solver.set_warm_start(true);
+    for (double force : {20.0, 35.0, 12.0, 80.0}) {
+      const ContactResult c = solver.SolveForce(h, mask, force, r.p);
+      EXPECT_NEAR(c.force_n, force, 1e-6 * force);
+      r.force.push_back(c.force_n);
+      r.approach.push_back(c.approach_mm);
+    }
+    LimitVectorIsa(before);
+    return r;
+  };
+  const Run best = run(VectorIsa::kAvx512);
+  for (VectorIsa cap : {VectorIsa::kAvx2, VectorIsa::kBaseline}) {
+    const Run r = run(cap);
+    for (size_t k = 0; k < best.force.size(); ++k) {
+      EXPECT_EQ(std::bit_cast<uint64_t>(r.force[k]), std::bit_cast<uint64_t>(best.force[k]));
+      EXPECT_EQ(std::bit_cast<uint64_t>(r.approach[k]), std::bit_cast<uint64_t>(best.approach[k]));
+    }
+    for (size_t c = 0; c < h.size(); ++c) {
+      ASSERT_EQ(std::bit_cast<uint32_t>(r.p[c]), std::bit_cast<uint32_t>(best.p[c]))
+          << "cell " << c;
     }
   }
 }

@@ -27,6 +27,8 @@
 //    k = E (1 - nu) / ((1 + nu)(1 - 2 nu) t), the q -> 0 limit of the layer. No solve.
 #include "surfgrind/sim/contact/contact_solver.h"
 
+#include "surfgrind/sim/vector_isa.h"
+
 #include <fftw3.h>
 
 #include <algorithm>
@@ -99,10 +101,9 @@ double LayerF(double q, double nu) {
 }
 
 // The Winkler model's passes over the grid. The cells are independent springs, so each pass is a
-// plain reduction over the cells; in GCC's vector types they run four doubles at a time in the
-// AVX2 clone (GCC 12 leaves the max reductions scalar even under `omp simd`). Masked cells carry
-// base = -inf, which no finite approach makes positive. Sums change only by rounding with the
-// lane order.
+// plain reduction over the cells, in GCC's vector types (GCC 12 leaves the max reductions scalar
+// even under `omp simd`). Masked cells carry base = -inf, which no finite approach makes
+// positive. Sums change only by rounding with the lane order.
 using V4d = double __attribute__((vector_size(32)));
 using V4l = int64_t __attribute__((vector_size(32)));
 using V4f = float __attribute__((vector_size(16)));
@@ -112,6 +113,19 @@ using V4u8 = uint8_t __attribute__((vector_size(4)));
 inline void Load4(const double* p, V4d& v) { std::memcpy(&v, p, sizeof v); }
 inline double HorizontalMax(const V4d& v) {
   return std::max(std::max(v[0], v[1]), std::max(v[2], v[3]));
+}
+
+// Eight doubles in one vector, for the AVX-512 versions of the sum and the pressures below.
+using V8d = double __attribute__((vector_size(64)));
+using V8f = float __attribute__((vector_size(32)));
+inline void Load8(const double* p, V8d& v) { std::memcpy(&v, p, sizeof v); }
+inline double HorizontalMax8(const V8d& v) {
+  double m = v[0];
+  for (int q = 1; q < 8; ++q) m = std::max(m, v[q]);  // any order: the same largest
+  return m;
+}
+inline double HorizontalSum8(const V8d& v) {
+  return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
 }
 
 // base[c] = h[c] - gap[c] where the cell may carry pressure (mask set, height and gap finite: then
@@ -153,22 +167,31 @@ __attribute__((target_clones("avx2", "default"))) int WinklerBase(const float* h
   return count_s;
 }
 
-// The sum of the positive interferences base + delta, and how many cells have one.
-__attribute__((target_clones("avx2", "default"))) double WinklerSum(const double* base, int n,
-                                                                    double delta, int* active) {
-  V4d sum = V4d{};
-  V4l count = V4l{};
+// The sum of the positive interferences base + delta, and how many cells have one; the
+// pressures k max(base + delta, 0) into out, with their sum, maximum (0 if none) and count.
+// Eight lanes: one AVX-512 register, or the two four-lane halves (lanes q and q + 4) elsewhere
+// (GCC 12 lowers a 64-byte vector to AVX2 with stack spills), the same sums in each: lane q
+// adds cells c = q mod 8, and the lanes are added in the order of HorizontalSum8.
+constexpr V8d kOne = {1, 1, 1, 1, 1, 1, 1, 1};
+constexpr V4d kOne4 = {1, 1, 1, 1};
+inline int HorizontalTotal8(const V8d& v) {
+  double c = 0;  // the counts in doubles: exact, and GCC selects them well
+  for (int q = 0; q < 8; ++q) c += v[q];
+  return static_cast<int>(c);
+}
+#define SURFGRIND_V4 __attribute__((target("avx512f,avx512dq,avx512vl,avx512bw")))
+SURFGRIND_V4 double WinklerSum8(const double* base, int n, double delta, int* active) {
+  V8d sum = V8d{}, count = V8d{};
   int c = 0;
-  for (; c + 4 <= n; c += 4) {
-    V4d b;
-    Load4(base + c, b);
-    const V4d ic = b + delta;
-    const V4l pos = ic > 0;
-    sum += pos ? ic : V4d{};
-    count -= pos;
+  for (; c + 8 <= n; c += 8) {
+    V8d b;
+    Load8(base + c, b);
+    const V8d ic = b + delta;
+    sum += ic > 0 ? ic : V8d{};
+    count += ic > 0 ? kOne : V8d{};
   }
-  double s = (sum[0] + sum[1]) + (sum[2] + sum[3]);
-  int m = static_cast<int>(count[0] + count[1] + count[2] + count[3]);
+  double s = HorizontalSum8(sum);
+  int m = HorizontalTotal8(count);
   for (; c < n; ++c) {
     const double ic = base[c] + delta;
     if (ic > 0) {
@@ -179,29 +202,52 @@ __attribute__((target_clones("avx2", "default"))) double WinklerSum(const double
   *active = m;
   return s;
 }
-
-// The pressures k max(base + delta, 0) into out, with their sum, maximum (0 if none) and count.
-__attribute__((target_clones("avx2", "default"))) void WinklerPressures(const double* base, int n,
-                                                                        double delta, double k,
-                                                                        float* out, double* sum,
-                                                                        double* max, int* cells) {
-  V4d s4 = V4d{}, pmax4 = V4d{};
-  V4l count = V4l{};
+__attribute__((target_clones("avx2", "default"))) double WinklerSumHalves(const double* base, int n,
+                                                                          double delta,
+                                                                          int* active) {
+  V4d sum_a = V4d{}, sum_b = V4d{}, count_a = V4d{}, count_b = V4d{};
   int c = 0;
-  for (; c + 4 <= n; c += 4) {
-    V4d b;
-    Load4(base + c, b);
-    const V4d ic = b + delta;
-    const V4d pc = ic > 0 ? k * ic : V4d{};
-    const V4f pf = __builtin_convertvector(pc, V4f);
-    std::memcpy(out + c, &pf, sizeof pf);
-    s4 += pc;
-    pmax4 = pc > pmax4 ? pc : pmax4;
-    count -= pc > 0;
+  for (; c + 8 <= n; c += 8) {
+    V4d a, b;
+    Load4(base + c, a);
+    Load4(base + c + 4, b);
+    const V4d ia = a + delta, ib = b + delta;
+    sum_a += ia > 0 ? ia : V4d{};
+    sum_b += ib > 0 ? ib : V4d{};
+    count_a += ia > 0 ? kOne4 : V4d{};
+    count_b += ib > 0 ? kOne4 : V4d{};
   }
-  double s = (s4[0] + s4[1]) + (s4[2] + s4[3]);
-  double pmax = HorizontalMax(pmax4);
-  int m = static_cast<int>(count[0] + count[1] + count[2] + count[3]);
+  const V4d t = sum_a + sum_b, k = count_a + count_b;
+  double s = (t[0] + t[1]) + (t[2] + t[3]);
+  int m = static_cast<int>((k[0] + k[1]) + (k[2] + k[3]));
+  for (; c < n; ++c) {
+    const double ic = base[c] + delta;
+    if (ic > 0) {
+      s += ic;
+      ++m;
+    }
+  }
+  *active = m;
+  return s;
+}
+SURFGRIND_V4 void WinklerPressures8(const double* base, int n, double delta, double k, float* out,
+                                    double* sum, double* max, int* cells) {
+  V8d s8 = V8d{}, pmax8 = V8d{}, count = V8d{};
+  int c = 0;
+  for (; c + 8 <= n; c += 8) {
+    V8d b;
+    Load8(base + c, b);
+    const V8d ic = b + delta;
+    const V8d pc = ic > 0 ? k * ic : V8d{};
+    const V8f pf = __builtin_convertvector(pc, V8f);
+    std::memcpy(out + c, &pf, sizeof pf);
+    s8 += pc;
+    pmax8 = pc > pmax8 ? pc : pmax8;
+    count += pc > 0 ? kOne : V8d{};
+  }
+  double s = HorizontalSum8(s8);
+  double pmax = HorizontalMax8(pmax8);
+  int m = HorizontalTotal8(count);
   for (; c < n; ++c) {
     const double ic = base[c] + delta;
     const double pc = ic > 0 ? k * ic : 0.0;
@@ -213,6 +259,59 @@ __attribute__((target_clones("avx2", "default"))) void WinklerPressures(const do
   *sum = s;
   *max = pmax;
   *cells = m;
+}
+__attribute__((target_clones("avx2", "default"))) void WinklerPressuresHalves(
+    const double* base, int n, double delta, double k, float* out, double* sum, double* max,
+    int* cells) {
+  V4d s_a = V4d{}, s_b = V4d{}, max_a = V4d{}, max_b = V4d{}, count_a = V4d{}, count_b = V4d{};
+  int c = 0;
+  for (; c + 8 <= n; c += 8) {
+    V4d a, b;
+    Load4(base + c, a);
+    Load4(base + c + 4, b);
+    const V4d ia = a + delta, ib = b + delta;
+    const V4d pa = ia > 0 ? k * ia : V4d{}, pb = ib > 0 ? k * ib : V4d{};
+    const V4f fa = __builtin_convertvector(pa, V4f), fb = __builtin_convertvector(pb, V4f);
+    std::memcpy(out + c, &fa, sizeof fa);
+    std::memcpy(out + c + 4, &fb, sizeof fb);
+    s_a += pa;
+    s_b += pb;
+    max_a = pa > max_a ? pa : max_a;
+    max_b = pb > max_b ? pb : max_b;
+    count_a += pa > 0 ? kOne4 : V4d{};
+    count_b += pb > 0 ? kOne4 : V4d{};
+  }
+  const V4d t = s_a + s_b, kc = count_a + count_b;
+  double s = (t[0] + t[1]) + (t[2] + t[3]);
+  double pmax = std::max(HorizontalMax(max_a), HorizontalMax(max_b));
+  int m = static_cast<int>((kc[0] + kc[1]) + (kc[2] + kc[3]));
+  for (; c < n; ++c) {
+    const double ic = base[c] + delta;
+    const double pc = ic > 0 ? k * ic : 0.0;
+    out[c] = static_cast<float>(pc);
+    s += pc;
+    pmax = std::max(pmax, pc);
+    m += pc > 0;
+  }
+  *sum = s;
+  *max = pmax;
+  *cells = m;
+}
+// The AVX-512 versions also want BW (x86-64-v4): every AVX-512 CPU with DQ and VL has it.
+bool HaveV4() {
+  static const bool have = __builtin_cpu_supports("avx512bw");
+  return have && VectorIsaInUse() == VectorIsa::kAvx512;
+}
+double WinklerSum(const double* base, int n, double delta, int* active) {
+  return HaveV4() ? WinklerSum8(base, n, delta, active) : WinklerSumHalves(base, n, delta, active);
+}
+void WinklerPressures(const double* base, int n, double delta, double k, float* out, double* sum,
+                      double* max, int* cells) {
+  if (HaveV4()) {
+    WinklerPressures8(base, n, delta, k, out, sum, max, cells);
+  } else {
+    WinklerPressuresHalves(base, n, delta, k, out, sum, max, cells);
+  }
 }
 
 // --- The load-controlled CG's passes over the cells, four doubles at a time ---------------------

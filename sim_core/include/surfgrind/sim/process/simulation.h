@@ -15,6 +15,7 @@
 #include "surfgrind/sim/path/pose.h"
 #include "surfgrind/sim/process/surfel_index.h"
 #include "surfgrind/sim/surfel/surfel_state.h"
+#include "surfgrind/sim/vector_isa.h"
 
 namespace surfgrind::sim {
 
@@ -101,15 +102,6 @@ void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& gr
 void GridPoints(std::span<const float> x_mm, std::span<const float> y_mm,
                 std::span<const float> z_mm, const ContactGrid& grid, const GriddingParams& params,
                 GriddingScratch& scratch, std::span<float> height_mm, std::span<uint8_t> mask);
-
-// The contact step's vector kernels come in versions for the build's baseline (SSE2), AVX2 and
-// AVX-512 (F, DQ, VL), picked at run time by what the CPU has; all give the same bits. Tests and
-// benchmarks may cap the choice to compare them on one machine (process-wide; not meant to
-// change while steps run). Returns the cap before.
-enum class VectorIsa { kBaseline = 0, kAvx2 = 1, kAvx512 = 2 };
-VectorIsa LimitVectorIsa(VectorIsa cap);
-// The version the kernels use now: the best the CPU has, within the cap.
-VectorIsa VectorIsaInUse();
 
 // The simulation of a program on one surfel state. Everything a step needs is allocated here.
 class ProcessSimulation {
