@@ -30,6 +30,7 @@
 #include "surfgrind/sim/vector_isa.h"
 
 #include <fftw3.h>
+#include <immintrin.h>
 
 #include <algorithm>
 #include <cmath>
@@ -131,10 +132,8 @@ inline double HorizontalSum8(const V8d& v) {
 // base[c] = h[c] - gap[c] where the cell may carry pressure (mask set, height and gap finite: then
 // and only then is the difference finite), else -inf. Returns the number of such cells and their
 // largest base in *max_base (-inf if none).
-__attribute__((target_clones("avx2", "default"))) int WinklerBase(const float* h,
-                                                                  const uint8_t* mask,
-                                                                  const double* gap, int n,
-                                                                  double* base, double* max_base) {
+__attribute__((target_clones("avx2", "default"))) int WinklerBaseLanes(
+    const float* h, const uint8_t* mask, const double* gap, int n, double* base, double* max_base) {
   const V4d neg_inf = V4d{} - kInf;
   V4d best = neg_inf;
   V4l count = V4l{};
@@ -166,6 +165,44 @@ __attribute__((target_clones("avx2", "default"))) int WinklerBase(const float* h
   *max_base = best_s;
   return count_s;
 }
+
+// The same eight cells at a time with AVX-512 (the max and the count do not depend on the order).
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593: its own placeholders
+__attribute__((target("avx512f,avx512dq,avx512vl,avx512bw"))) int WinklerBase8(
+    const float* h, const uint8_t* mask, const double* gap, int n, double* base, double* max_base) {
+  const __m512d neg_inf = _mm512_set1_pd(-kInf), inf = _mm512_set1_pd(kInf);
+  __m512d best = neg_inf;
+  int count = 0;
+  int c = 0;
+  for (; c + 8 <= n; c += 8) {
+    const __m512d b =
+        _mm512_sub_pd(_mm512_cvtps_pd(_mm256_loadu_ps(h + c)), _mm512_loadu_pd(gap + c));
+    uint64_t m64;
+    std::memcpy(&m64, mask + c, sizeof m64);
+    const __mmask8 set =
+        _mm_test_epi8_mask(_mm_cvtsi64_si128(static_cast<int64_t>(m64)), _mm_set1_epi8(-1));
+    const __mmask8 good = set & _mm512_cmp_pd_mask(_mm512_abs_pd(b), inf, _CMP_LT_OQ);
+    const __m512d bc = _mm512_mask_blend_pd(good, neg_inf, b);
+    _mm512_storeu_pd(base + c, bc);
+    best = _mm512_max_pd(bc, best);
+    count += __builtin_popcount(good);
+  }
+  alignas(64) double lanes[8];
+  _mm512_store_pd(lanes, best);
+  double best_s = -kInf;
+  for (double v : lanes) best_s = std::max(best_s, v);
+  for (; c < n; ++c) {
+    const double b = static_cast<double>(h[c]) - gap[c];
+    const bool good = mask[c] != 0 && std::fabs(b) < kInf;
+    base[c] = good ? b : -kInf;
+    best_s = std::max(best_s, base[c]);
+    count += good;
+  }
+  *max_base = best_s;
+  return count;
+}
+#pragma GCC diagnostic pop
 
 // The sum of the positive interferences base + delta, and how many cells have one; the
 // pressures k max(base + delta, 0) into out, with their sum, maximum (0 if none) and count.
@@ -301,6 +338,11 @@ __attribute__((target_clones("avx2", "default"))) void WinklerPressuresHalves(
 bool HaveV4() {
   static const bool have = __builtin_cpu_supports("avx512bw");
   return have && VectorIsaInUse() == VectorIsa::kAvx512;
+}
+int WinklerBase(const float* h, const uint8_t* mask, const double* gap, int n, double* base,
+                double* max_base) {
+  return HaveV4() ? WinklerBase8(h, mask, gap, n, base, max_base)
+                  : WinklerBaseLanes(h, mask, gap, n, base, max_base);
 }
 double WinklerSum(const double* base, int n, double delta, int* active) {
   return HaveV4() ? WinklerSum8(base, n, delta, active) : WinklerSumHalves(base, n, delta, active);
