@@ -129,6 +129,38 @@ inline double HorizontalSum8(const V8d& v) {
   return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
 }
 
+// The cells past the last whole group of lanes, one at a time, for every version of the passes.
+inline void WinklerBaseTail(const float* h, const uint8_t* mask, const double* gap, int c, int n,
+                            double* base, double& best, int& count) {
+  for (; c < n; ++c) {
+    const double b = static_cast<double>(h[c]) - gap[c];
+    const bool good = mask[c] != 0 && std::fabs(b) < kInf;
+    base[c] = good ? b : -kInf;
+    best = std::max(best, base[c]);
+    count += good;
+  }
+}
+inline void WinklerSumTail(const double* base, int c, int n, double delta, double& s, int& m) {
+  for (; c < n; ++c) {
+    const double ic = base[c] + delta;
+    if (ic > 0) {
+      s += ic;
+      ++m;
+    }
+  }
+}
+inline void WinklerPressuresTail(const double* base, int c, int n, double delta, double k,
+                                 float* out, double& s, double& pmax, int& m) {
+  for (; c < n; ++c) {
+    const double ic = base[c] + delta;
+    const double pc = ic > 0 ? k * ic : 0.0;
+    out[c] = static_cast<float>(pc);
+    s += pc;
+    pmax = std::max(pmax, pc);
+    m += pc > 0;
+  }
+}
+
 // base[c] = h[c] - gap[c] where the cell may carry pressure (mask set, height and gap finite: then
 // and only then is the difference finite), else -inf. Returns the number of such cells and their
 // largest base in *max_base (-inf if none).
@@ -155,13 +187,7 @@ __attribute__((target_clones("avx2", "default"))) int WinklerBaseLanes(
   }
   double best_s = HorizontalMax(best);
   int count_s = static_cast<int>(count[0] + count[1] + count[2] + count[3]);
-  for (; c < n; ++c) {
-    const double b = static_cast<double>(h[c]) - gap[c];
-    const bool good = mask[c] != 0 && std::fabs(b) < kInf;
-    base[c] = good ? b : -kInf;
-    best_s = std::max(best_s, base[c]);
-    count_s += good;
-  }
+  WinklerBaseTail(h, mask, gap, c, n, base, best_s, count_s);
   *max_base = best_s;
   return count_s;
 }
@@ -192,13 +218,7 @@ __attribute__((target("avx512f,avx512dq,avx512vl,avx512bw"))) int WinklerBase8(
   _mm512_store_pd(lanes, best);
   double best_s = -kInf;
   for (double v : lanes) best_s = std::max(best_s, v);
-  for (; c < n; ++c) {
-    const double b = static_cast<double>(h[c]) - gap[c];
-    const bool good = mask[c] != 0 && std::fabs(b) < kInf;
-    base[c] = good ? b : -kInf;
-    best_s = std::max(best_s, base[c]);
-    count += good;
-  }
+  WinklerBaseTail(h, mask, gap, c, n, base, best_s, count);
   *max_base = best_s;
   return count;
 }
@@ -229,13 +249,7 @@ SURFGRIND_V4 double WinklerSum8(const double* base, int n, double delta, int* ac
   }
   double s = HorizontalSum8(sum);
   int m = HorizontalTotal8(count);
-  for (; c < n; ++c) {
-    const double ic = base[c] + delta;
-    if (ic > 0) {
-      s += ic;
-      ++m;
-    }
-  }
+  WinklerSumTail(base, c, n, delta, s, m);
   *active = m;
   return s;
 }
@@ -257,13 +271,7 @@ __attribute__((target_clones("avx2", "default"))) double WinklerSumHalves(const 
   const V4d t = sum_a + sum_b, k = count_a + count_b;
   double s = (t[0] + t[1]) + (t[2] + t[3]);
   int m = static_cast<int>((k[0] + k[1]) + (k[2] + k[3]));
-  for (; c < n; ++c) {
-    const double ic = base[c] + delta;
-    if (ic > 0) {
-      s += ic;
-      ++m;
-    }
-  }
+  WinklerSumTail(base, c, n, delta, s, m);
   *active = m;
   return s;
 }
@@ -285,14 +293,7 @@ SURFGRIND_V4 void WinklerPressures8(const double* base, int n, double delta, dou
   double s = HorizontalSum8(s8);
   double pmax = HorizontalMax8(pmax8);
   int m = HorizontalTotal8(count);
-  for (; c < n; ++c) {
-    const double ic = base[c] + delta;
-    const double pc = ic > 0 ? k * ic : 0.0;
-    out[c] = static_cast<float>(pc);
-    s += pc;
-    pmax = std::max(pmax, pc);
-    m += pc > 0;
-  }
+  WinklerPressuresTail(base, c, n, delta, k, out, s, pmax, m);
   *sum = s;
   *max = pmax;
   *cells = m;
@@ -322,14 +323,7 @@ __attribute__((target_clones("avx2", "default"))) void WinklerPressuresHalves(
   double s = (t[0] + t[1]) + (t[2] + t[3]);
   double pmax = std::max(HorizontalMax(max_a), HorizontalMax(max_b));
   int m = static_cast<int>((kc[0] + kc[1]) + (kc[2] + kc[3]));
-  for (; c < n; ++c) {
-    const double ic = base[c] + delta;
-    const double pc = ic > 0 ? k * ic : 0.0;
-    out[c] = static_cast<float>(pc);
-    s += pc;
-    pmax = std::max(pmax, pc);
-    m += pc > 0;
-  }
+  WinklerPressuresTail(base, c, n, delta, k, out, s, pmax, m);
   *sum = s;
   *max = pmax;
   *cells = m;

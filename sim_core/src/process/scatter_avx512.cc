@@ -37,7 +37,7 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
   const __m512 r2 = _mm512_set1_ps(g.r2);
   const __m512 floor = _mm512_set1_ps(kShepardFloorMm2), one = _mm512_set1_ps(1.0f);
   const __m512i eight = _mm512_set1_epi32(8);
-  int32_t at = -1, at_row = -1, at_col = 0;
+  WindowAt window;
   WindowAcc<16> acc;  // the window in the registers, as ScatterNarrowT keeps it
   for (size_t k0 = 0; k0 < n; k0 += kScatterBlock) {
     const size_t m = n - k0 < kScatterBlock ? n - k0 : kScatterBlock;
@@ -50,8 +50,7 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
     bool any_tall = false;
     for (int q = 0; q < 16; ++q) any_tall |= tall[q] != 0;
     if (any_tall) {
-      if (at >= 0) acc.Store(wsum + at, zsum + at, row);
-      at = at_row = -1;
+      StoreWindow(acc, window, wsum, zsum, row);
       V16i unused{};
       for (size_t l = 0; l < m; l += 16) StencilWeights<V16f, V16i>(b, l, g, slots, unused);
       ScatterTallBlock(b, m, slots, g, wsum, zsum);
@@ -69,15 +68,9 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
       for (size_t p = 0; p < 2 && l + p < m; ++p) {
         if (b.window[l + p] < 0) continue;
         const int32_t js = b.row0[l + p], is0 = b.first_col[l + p];
-        if (js != at_row || is0 < at_col || is0 > at_col + 12) {
-          if (at >= 0) acc.Store(wsum + at, zsum + at, row);
-          at_row = js;
-          at_col = is0 & ~7;
-          at = js * static_cast<int32_t>(row) + at_col;
-          acc.Load(wsum + at, zsum + at, row);
-        }
+        ServePoint(acc, window, js, is0, wsum, zsum, row);
         // Window lane s + c takes place c (row 0) and 4 + c (row 1) of point p.
-        const int s = is0 - at_col;
+        const int s = is0 - window.col;
         const __mmask16 lanes = static_cast<__mmask16>(0xFu << s);
         const __m512i idx0 =
             _mm512_sub_epi32(twice, _mm512_set1_epi32(2 * s - static_cast<int>(p)));
@@ -89,7 +82,7 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
       }
     }
   }
-  if (at >= 0) acc.Store(wsum + at, zsum + at, row);
+  StoreWindow(acc, window, wsum, zsum, row);
 }
 
 }  // namespace

@@ -399,6 +399,31 @@ struct WindowAcc<16> {
   }
 };
 
+// Where the window in the registers sits: its first accumulator (-1: none yet), row and column.
+struct WindowAt {
+  int32_t at = -1, row = -1, col = 0;
+};
+// Stores the window, if any, and leaves none in the registers.
+template <int L>
+inline void StoreWindow(WindowAcc<L>& acc, WindowAt& w, float* wsum, float* zsum, size_t row) {
+  if (w.at >= 0) acc.Store(wsum + w.at, zsum + w.at, row);
+  w = WindowAt{};
+}
+
+// Moves the window, if it must, to serve a point of rows js, js + 1 and first column is0: it
+// serves while the point's rows are its rows and its four columns fall in its sixteen. A move
+// stores the window and loads the next.
+template <int L>
+inline void ServePoint(WindowAcc<L>& acc, WindowAt& w, int32_t js, int32_t is0, float* wsum,
+                       float* zsum, size_t row) {
+  if (js == w.row && is0 >= w.col && is0 <= w.col + 12) return;
+  StoreWindow(acc, w, wsum, zsum, row);
+  w.row = js;
+  w.col = is0 & ~7;
+  w.at = js * static_cast<int32_t>(row) + w.col;
+  acc.Load(wsum + w.at, zsum + w.at, row);
+}
+
 template <int L>
 inline void ScatterNarrowT(const float* xs, const float* ys, const float* zs, size_t stride,
                            size_t n, const ScatterLayout& g, float* wsum, float* zsum,
@@ -407,8 +432,7 @@ inline void ScatterNarrowT(const float* xs, const float* ys, const float* zs, si
   using VI = typename Lanes<L>::I;
   ScatterBlock b;
   const size_t row = g.stride;
-  // The window in the accumulators: its first accumulator (-1: none yet), row and column.
-  int32_t at = -1, at_row = -1, at_col = 0;
+  WindowAt w;
   WindowAcc<L> acc;
   for (size_t k0 = 0; k0 < n; k0 += kScatterBlock) {
     const size_t m = n - k0 < kScatterBlock ? n - k0 : kScatterBlock;
@@ -418,27 +442,19 @@ inline void ScatterNarrowT(const float* xs, const float* ys, const float* zs, si
     bool any_tall = false;
     for (int q = 0; q < L; ++q) any_tall |= tall[q] != 0;
     if (any_tall) {
-      if (at >= 0) acc.Store(wsum + at, zsum + at, row);
-      at = at_row = -1;
+      StoreWindow(acc, w, wsum, zsum, row);
       ScatterTallBlock(b, m, slots, g, wsum, zsum);
       continue;
     }
     for (size_t l = 0; l < m; ++l) {
       if (b.window[l] < 0) continue;
-      // The window in the registers serves while the point's rows are its rows and its four
-      // columns fall in its sixteen (the slots hold up to twelve zeros before the values).
-      const int32_t js = b.row0[l], is0 = b.first_col[l];
-      if (js != at_row || is0 < at_col || is0 > at_col + 12) {
-        if (at >= 0) acc.Store(wsum + at, zsum + at, row);
-        at_row = js;
-        at_col = is0 & ~7;
-        at = js * static_cast<int32_t>(row) + at_col;
-        acc.Load(wsum + at, zsum + at, row);
-      }
-      acc.Add(slots + l * kSlotsPerPoint * kSlot + 12 - (is0 - at_col));
+      const int32_t is0 = b.first_col[l];
+      ServePoint(acc, w, b.row0[l], is0, wsum, zsum, row);
+      // The slots hold up to twelve zeros before the values.
+      acc.Add(slots + l * kSlotsPerPoint * kSlot + 12 - (is0 - w.col));
     }
   }
-  if (at >= 0) acc.Store(wsum + at, zsum + at, row);
+  StoreWindow(acc, w, wsum, zsum, row);
 }
 
 }  // namespace
