@@ -207,6 +207,47 @@ TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder
   EXPECT_GE(index.rebuilds(), 1);
 }
 
+TEST(SurfelIndex, CandidateRangesFollowPointsGroundAlongNormalsOfAnyTilt) {
+  // The index grows a query along each axis by the move times the largest normal component
+  // there: none across a flat plate, a little for one tilted by 0.1 mrad (float rounding then
+  // matters), fully for a steep one. Plates ground down by up to 0.9 mm (no rebuild at 2 mm
+  // cells), then queried with boxes whose faces fall anywhere: every surfel whose displaced
+  // point is in a box must be a candidate, against a brute-force scan.
+  for (double tilt : {0.0, 1e-4, 0.3}) {
+    NurbsSurface plate = testing::Plate(30, 30, 0);
+    for (Eigen::Vector3d& c : plate.control_points) c.z() = std::tan(tilt) * c.x() + 500;
+    const auto m = Build(plate, 0.25, 0.95);
+    SurfelState s = MakeSurfelState(*m);
+    SurfelIndex index(*m, s, 2.0);
+    std::mt19937 rng(9);
+    std::uniform_real_distribution<float> depth(0, 0.9f), u(-2, 32), size(0.3f, 6);
+    for (size_t i = 0; i < m->size(); ++i) {
+      s.d_mm[i] -= depth(rng);
+      index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
+    }
+    index.Refresh(s);
+    ASSERT_EQ(index.rebuilds(), 0) << "tilt " << tilt;
+    const SurfelIndex::CellOrder order = index.cell_order();
+    size_t found = 0;
+    for (int q = 0; q < 300; ++q) {
+      const Eigen::Vector3f lo(u(rng), u(rng), static_cast<float>(500 + std::tan(tilt) * 15 - 12));
+      const Eigen::Vector3f hi = lo + Eigen::Vector3f(size(rng), size(rng), 24);
+      std::vector<uint8_t> in(m->size(), 0);
+      index.ForEachCandidateRange(lo, hi, [&](size_t begin, size_t end) {
+        for (size_t k = begin; k < end; ++k) in[order.id[k]] = 1;
+      });
+      for (size_t i = 0; i < m->size(); ++i) {
+        const Eigen::Vector3f p = s.DisplacedPoint(*m, i);
+        if ((p.array() >= lo.array()).all() && (p.array() <= hi.array()).all()) {
+          ASSERT_TRUE(in[i]) << "tilt " << tilt << ", surfel " << i;
+          ++found;
+        }
+      }
+    }
+    EXPECT_GT(found, 1000u) << "tilt " << tilt;
+  }
+}
+
 namespace {
 
 // Shepard by definition: every point against every cell, in double. A point within a

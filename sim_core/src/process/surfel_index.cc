@@ -8,7 +8,22 @@ namespace surfgrind::sim {
 SurfelIndex::SurfelIndex(const WorkpieceModel& model, const SurfelState& state, double cell_mm)
     : model_(model), cell_mm_(cell_mm) {
   Eigen::Vector3f lo = Eigen::Vector3f::Constant(INFINITY);
-  for (size_t i = 0; i < model.size(); ++i) lo = lo.cwiseMin(state.DisplacedPoint(model, i));
+  Eigen::Vector3f reach = Eigen::Vector3f::Zero();
+  float largest = 0;
+  for (size_t i = 0; i < model.size(); ++i) {
+    const Eigen::Vector3f q = state.DisplacedPoint(model, i);
+    lo = lo.cwiseMin(q);
+    reach = reach.cwiseMax(model.n_W[i].cwiseAbs());
+    if (std::isfinite(q.cwiseAbs().maxCoeff()))
+      largest = std::max(largest, q.cwiseAbs().maxCoeff());
+  }
+  // NaN normals (none in a valid model) would give no reach: then every axis moves fully.
+  for (int axis = 0; axis < 3; ++axis) {
+    normal_reach_[axis] = std::isfinite(reach[axis]) ? std::min(1.0f, reach[axis]) : 1.0;
+  }
+  // A coordinate's float rounding is half an ulp of the largest (2^-24 relative); a moved point
+  // is a few roundings from the one built: eight ulps, and 0.1 um at least.
+  rounding_mm_ = std::max(1e-4, 8.0 * std::ldexp(static_cast<double>(largest), -23));
   // The origin sits well below every point, so cell coordinates stay non-negative even after
   // points move; 21 bits per axis cover 2 million cells, 2 km at 1 mm cells.
   origin_ = lo.cast<double>() - Eigen::Vector3d::Constant(64 * cell_mm_);
@@ -184,11 +199,12 @@ uint32_t SurfelIndex::BuildNode(uint32_t begin, uint32_t end) {
 
 std::array<int64_t, 6> SurfelIndex::CellBox(const Eigen::Vector3f& lo,
                                             const Eigen::Vector3f& hi) const {
-  const double pad = moved_mm_;
-  const Eigen::Vector3d a =
-      (lo.cast<double>() - origin_ - Eigen::Vector3d::Constant(pad)) / cell_mm_;
-  const Eigen::Vector3d b =
-      (hi.cast<double>() - origin_ + Eigen::Vector3d::Constant(pad)) / cell_mm_;
+  // Points moved since the build (along -n) may have left their cells by this much per axis.
+  const Eigen::Vector3d pad =
+      moved_mm_ > 0 ? Eigen::Vector3d(moved_mm_ * normal_reach_.array() + rounding_mm_)
+                    : Eigen::Vector3d::Zero();
+  const Eigen::Vector3d a = (lo.cast<double>() - origin_ - pad) / cell_mm_;
+  const Eigen::Vector3d b = (hi.cast<double>() - origin_ + pad) / cell_mm_;
   std::array<int64_t, 6> box;
   for (int axis = 0; axis < 3; ++axis) {
     // In double until cut to the bounds, so that no huge or NaN value is cast to an integer.

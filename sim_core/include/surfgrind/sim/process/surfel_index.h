@@ -4,7 +4,8 @@
 //
 // Updating as points move: grinding moves displaced points only along their normals, and only
 // by the removed depth. The index records the largest such move since it was built; queries are
-// inflated by it, so a moved surfel is still found, and the index rebuilds itself (into its own
+// inflated by it along each axis times the largest normal component there (a flat face's points
+// move along z only), so a moved surfel is still found, and the index rebuilds itself (into its own
 // buffers, allocating nothing) once the move exceeds half a cell. A rebuild is O(n), but moves are
 // bounded by the depth ground away, so it is rare (never, on a finishing pass).
 //
@@ -137,6 +138,11 @@ class SurfelIndex {
   double moved_mm_ = 0;
   int rebuilds_ = 0;
   Eigen::Vector3d origin_;
+  // A surfel moves along -n only, so its displaced point moves along axis a by at most
+  // |n_a| times its move: the largest |n_a| of any surfel, per axis (a plate's normals leave x
+  // and y still), and what float rounding of a moved point can add (mm).
+  Eigen::Vector3d normal_reach_ = Eigen::Vector3d::Ones();
+  double rounding_mm_ = 1e-4;
   std::array<int64_t, 3> occupied_lo_{0, 0, 0}, occupied_hi_{-1, -1, -1};  // cells, inclusive
   // Open-addressing table from cell key to the range [begin, end) of `ids_`.
   std::vector<uint64_t> keys_;
