@@ -670,22 +670,25 @@ inline void ToContactFrame(const SurfelIndex::CellOrder& c, size_t k, float d,
 // kept. The vector path below computes the same operations in the same order (no FMA), so
 // both keep the same surfels with the same bits. (The index's arrays and the buffers come by
 // value: pointers in a struct behind a reference would be reloaded after every store.)
-size_t LocaliseScalar(const SurfelIndex::CellOrder c, size_t begin, size_t end,
-                      const LocaliseParams& p, const LocalBuffers out, size_t n) {
-  for (size_t k = begin; k < end; ++k) {
-    const float d = c.d[k];
-    float qx, qy, qz;
-    ToContactFrame(c, k, d, p, qx, qy, qz);
-    const float cosine = c.n_x[k] * p.z_C[0] + c.n_y[k] * p.z_C[1] + c.n_z[k] * p.z_C[2];
-    // No stock (d NaN): nothing to grind. Facing away from the wheel: not under it.
-    const bool drop = !std::isfinite(d) | (std::abs(qx) > p.hx) | (std::abs(qy) > p.hy) |
-                      (qz < -p.hz) | (qz > p.hz_up) | (cosine < 0.2f);
-    out.pos[n] = static_cast<uint32_t>(k);
-    out.x[n] = qx;
-    out.y[n] = qy;
-    out.z[n] = qz;
-    out.cosine[n] = cosine;
-    n += !drop;
+size_t LocaliseScalar(const SurfelIndex::CellOrder c, std::span<const SurfelIndex::Range> ranges,
+                      const LocaliseParams& p, const LocalBuffers out) {
+  size_t n = 0;
+  for (const auto& [begin, end] : ranges) {
+    for (size_t k = begin; k < end; ++k) {
+      const float d = c.d[k];
+      float qx, qy, qz;
+      ToContactFrame(c, k, d, p, qx, qy, qz);
+      const float cosine = c.n_x[k] * p.z_C[0] + c.n_y[k] * p.z_C[1] + c.n_z[k] * p.z_C[2];
+      // No stock (d NaN): nothing to grind. Facing away from the wheel: not under it.
+      const bool drop = !std::isfinite(d) | (std::abs(qx) > p.hx) | (std::abs(qy) > p.hy) |
+                        (qz < -p.hz) | (qz > p.hz_up) | (cosine < 0.2f);
+      out.pos[n] = static_cast<uint32_t>(k);
+      out.x[n] = qx;
+      out.y[n] = qy;
+      out.z[n] = qz;
+      out.cosine[n] = cosine;
+      n += !drop;
+    }
   }
   return n;
 }
@@ -706,9 +709,10 @@ constexpr std::array<uint64_t, 256> kPackTable = MakePackTable();
 // Eight candidates at a time (AVX2): streamed from the cell order, the kept lanes packed to the
 // front and stored whole (up to 8 lanes past the count). A last partial group masks its lanes;
 // it reads past `end` into the index's padding.
-__attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder c, size_t begin,
-                                                    size_t end, const LocaliseParams& p,
-                                                    const LocalBuffers out, size_t n) {
+__attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder c,
+                                                    std::span<const SurfelIndex::Range> ranges,
+                                                    const LocaliseParams& p,
+                                                    const LocalBuffers out) {
   const __m256 r0 = _mm256_set1_ps(p.r_CW[0]), r1 = _mm256_set1_ps(p.r_CW[1]);
   const __m256 r2 = _mm256_set1_ps(p.r_CW[2]), r3 = _mm256_set1_ps(p.r_CW[3]);
   const __m256 r4 = _mm256_set1_ps(p.r_CW[4]), r5 = _mm256_set1_ps(p.r_CW[5]);
@@ -724,44 +728,47 @@ __attribute__((target("avx2"))) size_t LocaliseAvx2(const SurfelIndex::CellOrder
   const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
   const __m256 inf = _mm256_set1_ps(INFINITY);
   const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-  for (size_t k = begin; k < end; k += 8) {
-    const __m256i pos = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(k)), lane);
-    const __m256 d = _mm256_loadu_ps(c.d + k);
-    const __m256 nx = _mm256_loadu_ps(c.n_x + k), ny = _mm256_loadu_ps(c.n_y + k);
-    const __m256 nz = _mm256_loadu_ps(c.n_z + k);
-    const __m256 vx =
-        _mm256_sub_ps(_mm256_add_ps(_mm256_loadu_ps(c.p_x + k), _mm256_mul_ps(d, nx)), ox);
-    const __m256 vy =
-        _mm256_sub_ps(_mm256_add_ps(_mm256_loadu_ps(c.p_y + k), _mm256_mul_ps(d, ny)), oy);
-    const __m256 vz =
-        _mm256_sub_ps(_mm256_add_ps(_mm256_loadu_ps(c.p_z + k), _mm256_mul_ps(d, nz)), oz);
-    const __m256 qx = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(r0, vx), _mm256_mul_ps(r1, vy)),
-                                    _mm256_mul_ps(r2, vz));
-    const __m256 qy = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(r3, vx), _mm256_mul_ps(r4, vy)),
-                                    _mm256_mul_ps(r5, vz));
-    const __m256 qz = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(r6, vx), _mm256_mul_ps(r7, vy)),
-                                    _mm256_mul_ps(r8, vz));
-    const __m256 cosine = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nx, zx), _mm256_mul_ps(ny, zy)),
-                                        _mm256_mul_ps(nz, zz));
-    // The scalar test's negation, NaN-exact: "not greater" and "not less" are true for NaN.
-    __m256 keep = _mm256_cmp_ps(_mm256_and_ps(d, abs_mask), inf, _CMP_LT_OQ);  // finite
-    keep = _mm256_and_ps(keep, _mm256_cmp_ps(_mm256_and_ps(qx, abs_mask), hx, _CMP_NGT_UQ));
-    keep = _mm256_and_ps(keep, _mm256_cmp_ps(_mm256_and_ps(qy, abs_mask), hy, _CMP_NGT_UQ));
-    keep = _mm256_and_ps(keep, _mm256_cmp_ps(qz, lo_z, _CMP_NLT_UQ));
-    keep = _mm256_and_ps(keep, _mm256_cmp_ps(qz, hi_z, _CMP_NGT_UQ));
-    keep = _mm256_and_ps(keep, _mm256_cmp_ps(cosine, min_cos, _CMP_NLT_UQ));
-    const __m256i valid = _mm256_cmpgt_epi32(_mm256_set1_epi32(static_cast<int>(end - k)), lane);
-    keep = _mm256_and_ps(keep, _mm256_castsi256_ps(valid));
-    const int mask = _mm256_movemask_ps(keep);
-    const __m256i perm =
-        _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(&kPackTable[mask])));
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.pos + n),
-                        _mm256_permutevar8x32_epi32(pos, perm));
-    _mm256_storeu_ps(out.x + n, _mm256_permutevar8x32_ps(qx, perm));
-    _mm256_storeu_ps(out.y + n, _mm256_permutevar8x32_ps(qy, perm));
-    _mm256_storeu_ps(out.z + n, _mm256_permutevar8x32_ps(qz, perm));
-    _mm256_storeu_ps(out.cosine + n, _mm256_permutevar8x32_ps(cosine, perm));
-    n += static_cast<size_t>(__builtin_popcount(static_cast<unsigned>(mask)));
+  size_t n = 0;
+  for (const auto& [begin, end] : ranges) {
+    for (size_t k = begin; k < end; k += 8) {
+      const __m256i pos = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(k)), lane);
+      const __m256 d = _mm256_loadu_ps(c.d + k);
+      const __m256 nx = _mm256_loadu_ps(c.n_x + k), ny = _mm256_loadu_ps(c.n_y + k);
+      const __m256 nz = _mm256_loadu_ps(c.n_z + k);
+      const __m256 vx =
+          _mm256_sub_ps(_mm256_add_ps(_mm256_loadu_ps(c.p_x + k), _mm256_mul_ps(d, nx)), ox);
+      const __m256 vy =
+          _mm256_sub_ps(_mm256_add_ps(_mm256_loadu_ps(c.p_y + k), _mm256_mul_ps(d, ny)), oy);
+      const __m256 vz =
+          _mm256_sub_ps(_mm256_add_ps(_mm256_loadu_ps(c.p_z + k), _mm256_mul_ps(d, nz)), oz);
+      const __m256 qx = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(r0, vx), _mm256_mul_ps(r1, vy)),
+                                      _mm256_mul_ps(r2, vz));
+      const __m256 qy = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(r3, vx), _mm256_mul_ps(r4, vy)),
+                                      _mm256_mul_ps(r5, vz));
+      const __m256 qz = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(r6, vx), _mm256_mul_ps(r7, vy)),
+                                      _mm256_mul_ps(r8, vz));
+      const __m256 cosine = _mm256_add_ps(
+          _mm256_add_ps(_mm256_mul_ps(nx, zx), _mm256_mul_ps(ny, zy)), _mm256_mul_ps(nz, zz));
+      // The scalar test's negation, NaN-exact: "not greater" and "not less" are true for NaN.
+      __m256 keep = _mm256_cmp_ps(_mm256_and_ps(d, abs_mask), inf, _CMP_LT_OQ);  // finite
+      keep = _mm256_and_ps(keep, _mm256_cmp_ps(_mm256_and_ps(qx, abs_mask), hx, _CMP_NGT_UQ));
+      keep = _mm256_and_ps(keep, _mm256_cmp_ps(_mm256_and_ps(qy, abs_mask), hy, _CMP_NGT_UQ));
+      keep = _mm256_and_ps(keep, _mm256_cmp_ps(qz, lo_z, _CMP_NLT_UQ));
+      keep = _mm256_and_ps(keep, _mm256_cmp_ps(qz, hi_z, _CMP_NGT_UQ));
+      keep = _mm256_and_ps(keep, _mm256_cmp_ps(cosine, min_cos, _CMP_NLT_UQ));
+      const __m256i valid = _mm256_cmpgt_epi32(_mm256_set1_epi32(static_cast<int>(end - k)), lane);
+      keep = _mm256_and_ps(keep, _mm256_castsi256_ps(valid));
+      const int mask = _mm256_movemask_ps(keep);
+      const __m256i perm = _mm256_cvtepu8_epi32(
+          _mm_loadl_epi64(reinterpret_cast<const __m128i*>(&kPackTable[mask])));
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(out.pos + n),
+                          _mm256_permutevar8x32_epi32(pos, perm));
+      _mm256_storeu_ps(out.x + n, _mm256_permutevar8x32_ps(qx, perm));
+      _mm256_storeu_ps(out.y + n, _mm256_permutevar8x32_ps(qy, perm));
+      _mm256_storeu_ps(out.z + n, _mm256_permutevar8x32_ps(qz, perm));
+      _mm256_storeu_ps(out.cosine + n, _mm256_permutevar8x32_ps(cosine, perm));
+      n += static_cast<size_t>(__builtin_popcount(static_cast<unsigned>(mask)));
+    }
   }
   return n;
 }
@@ -805,8 +812,9 @@ SURFGRIND_AVX512 inline __attribute__((always_inline)) void ToContactFrame16(
 
 // Sixteen at a time (AVX-512): the same operations in the same order, the kept lanes packed by
 // a compress and stored whole (up to 16 lanes past the count; reads up to 15 past `end`).
-SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c, size_t begin, size_t end,
-                                       const LocaliseParams& p, const LocalBuffers out, size_t n) {
+SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c,
+                                       std::span<const SurfelIndex::Range> ranges,
+                                       const LocaliseParams& p, const LocalBuffers out) {
   const Frame16 frame = MakeFrame16(p);
   const __m512 zx = _mm512_set1_ps(p.z_C[0]), zy = _mm512_set1_ps(p.z_C[1]);
   const __m512 zz = _mm512_set1_ps(p.z_C[2]);
@@ -814,46 +822,50 @@ SURFGRIND_AVX512 size_t LocaliseAvx512(const SurfelIndex::CellOrder c, size_t be
   const __m512 lo_z = _mm512_set1_ps(-p.hz), hi_z = _mm512_set1_ps(p.hz_up);
   const __m512 min_cos = _mm512_set1_ps(0.2f), inf = _mm512_set1_ps(INFINITY);
   const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-  for (size_t k = begin; k < end; k += 16) {
-    const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(k)), lane);
-    const __m512 d = _mm512_loadu_ps(c.d + k);
-    __m512 qx, qy, qz;
-    ToContactFrame16(c, k, d, frame, qx, qy, qz);
-    const __m512 nx = _mm512_loadu_ps(c.n_x + k), ny = _mm512_loadu_ps(c.n_y + k);
-    const __m512 nz = _mm512_loadu_ps(c.n_z + k);
-    const __m512 cosine = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(nx, zx), _mm512_mul_ps(ny, zy)),
-                                        _mm512_mul_ps(nz, zz));
-    const size_t left = end - k;
-    __mmask16 keep = left >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << left) - 1);
-    keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(d), inf, _CMP_LT_OQ);  // finite
-    keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(qx), hx, _CMP_NGT_UQ);
-    keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(qy), hy, _CMP_NGT_UQ);
-    keep &= _mm512_cmp_ps_mask(qz, lo_z, _CMP_NLT_UQ);
-    keep &= _mm512_cmp_ps_mask(qz, hi_z, _CMP_NGT_UQ);
-    keep &= _mm512_cmp_ps_mask(cosine, min_cos, _CMP_NLT_UQ);
-    _mm512_storeu_si512(out.pos + n, _mm512_maskz_compress_epi32(keep, pos));
-    _mm512_storeu_ps(out.x + n, _mm512_maskz_compress_ps(keep, qx));
-    _mm512_storeu_ps(out.y + n, _mm512_maskz_compress_ps(keep, qy));
-    _mm512_storeu_ps(out.z + n, _mm512_maskz_compress_ps(keep, qz));
-    _mm512_storeu_ps(out.cosine + n, _mm512_maskz_compress_ps(keep, cosine));
-    n += static_cast<size_t>(__builtin_popcount(keep));
+  size_t n = 0;
+  for (const auto& [begin, end] : ranges) {
+    for (size_t k = begin; k < end; k += 16) {
+      const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(k)), lane);
+      const __m512 d = _mm512_loadu_ps(c.d + k);
+      __m512 qx, qy, qz;
+      ToContactFrame16(c, k, d, frame, qx, qy, qz);
+      const __m512 nx = _mm512_loadu_ps(c.n_x + k), ny = _mm512_loadu_ps(c.n_y + k);
+      const __m512 nz = _mm512_loadu_ps(c.n_z + k);
+      const __m512 cosine = _mm512_add_ps(
+          _mm512_add_ps(_mm512_mul_ps(nx, zx), _mm512_mul_ps(ny, zy)), _mm512_mul_ps(nz, zz));
+      const size_t left = end - k;
+      __mmask16 keep = left >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << left) - 1);
+      keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(d), inf, _CMP_LT_OQ);  // finite
+      keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(qx), hx, _CMP_NGT_UQ);
+      keep &= _mm512_cmp_ps_mask(_mm512_abs_ps(qy), hy, _CMP_NGT_UQ);
+      keep &= _mm512_cmp_ps_mask(qz, lo_z, _CMP_NLT_UQ);
+      keep &= _mm512_cmp_ps_mask(qz, hi_z, _CMP_NGT_UQ);
+      keep &= _mm512_cmp_ps_mask(cosine, min_cos, _CMP_NLT_UQ);
+      _mm512_storeu_si512(out.pos + n, _mm512_maskz_compress_epi32(keep, pos));
+      _mm512_storeu_ps(out.x + n, _mm512_maskz_compress_ps(keep, qx));
+      _mm512_storeu_ps(out.y + n, _mm512_maskz_compress_ps(keep, qy));
+      _mm512_storeu_ps(out.z + n, _mm512_maskz_compress_ps(keep, qz));
+      _mm512_storeu_ps(out.cosine + n, _mm512_maskz_compress_ps(keep, cosine));
+      n += static_cast<size_t>(__builtin_popcount(keep));
+    }
   }
   return n;
 }
 
 #pragma GCC diagnostic pop
 
-size_t Localise(const SurfelIndex::CellOrder c, size_t begin, size_t end, const LocaliseParams& p,
-                const LocalBuffers out, size_t n) {
+// Localises the candidates of every range, in order, into out; returns the count.
+size_t Localise(const SurfelIndex::CellOrder c, std::span<const SurfelIndex::Range> ranges,
+                const LocaliseParams& p, const LocalBuffers out) {
   switch (VectorIsaInUse()) {
     case VectorIsa::kAvx512:
-      return LocaliseAvx512(c, begin, end, p, out, n);
+      return LocaliseAvx512(c, ranges, p, out);
     case VectorIsa::kAvx2:
-      return LocaliseAvx2(c, begin, end, p, out, n);
+      return LocaliseAvx2(c, ranges, p, out);
     case VectorIsa::kBaseline:
       break;
   }
-  return LocaliseScalar(c, begin, end, p, out, n);
+  return LocaliseScalar(c, ranges, p, out);
 }
 
 // The wheel-body check's preselection among cell-order positions [begin, end): the surfels with
@@ -1313,15 +1325,15 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   lp.hz = hz;
   lp.hz_up = hz_up;
   const SurfelIndex::CellOrder cells_in_order = index_.cell_order();
-  size_t n = 0;
-  index_.ForEachCandidateRange(centre_W - half_W, centre_W + half_W, [&](size_t begin, size_t end) {
-    // The vector paths write up to 16 lanes past the count (and the scan reads that far).
-    const size_t need = n + (end - begin) + 16;
-    if (need > local_pos_.size()) GrowLocal(need);  // first steps only
-    const LocalBuffers buffers{local_pos_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
-                               local_cos_.data()};
-    n = Localise(cells_in_order, begin, end, lp, buffers, n);
-  });
+  const std::span<const SurfelIndex::Range> ranges =
+      index_.CandidateRanges(centre_W - half_W, centre_W + half_W);
+  size_t candidates = 0;
+  for (const auto& [begin, end] : ranges) candidates += end - begin;
+  // The vector paths write up to 16 lanes past the count (and the scan reads that far).
+  if (candidates + 16 > local_pos_.size()) GrowLocal(candidates + 16);  // first steps only
+  const LocalBuffers buffers{local_pos_.data(), local_x_.data(), local_y_.data(), local_z_.data(),
+                             local_cos_.data()};
+  const size_t n = Localise(cells_in_order, ranges, lp, buffers);
   out.surfels = static_cast<int>(n);
   const SearchBox search{hx, hy, hz, hz_up};
   if (n == 0) {

@@ -227,6 +227,47 @@ void SurfelIndex::Refresh(const SurfelState& state) {
   }
 }
 
+std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Vector3f& lo,
+                                                                 const Eigen::Vector3f& hi) {
+  const std::array<int64_t, 6> box = CellBox(lo, hi);
+  const auto [x0, y0, z0, x1, y1, z1] = box;
+  if (box != cached_box_) {
+    cached_ranges_.clear();
+    // Each column's occupied layers first, then the cells in Query's order (z, y, x).
+    box_columns_.clear();
+    for (int64_t iy = y0; iy <= y1; ++iy) {
+      for (int64_t ix = x0; ix <= x1; ++ix) {
+        std::array<int32_t, 2> layers{0, -1};  // none
+        if (!columns_ok_) {
+          layers = {INT32_MIN, INT32_MAX};
+        } else {
+          const uint64_t column = Key(ix, iy, 0);
+          for (uint64_t slot = Mix(column) & col_mask_;; slot = (slot + 1) & col_mask_) {
+            if (col_keys_[slot] == column) {
+              layers = {col_z0_[slot], col_z1_[slot]};
+              break;
+            }
+            if (col_keys_[slot] == kEmpty) break;
+          }
+        }
+        box_columns_.push_back(layers);
+      }
+    }
+    for (int64_t iz = z0; iz <= z1; ++iz) {
+      const std::array<int32_t, 2>* column = box_columns_.data();
+      for (int64_t iy = y0; iy <= y1; ++iy) {
+        for (int64_t ix = x0; ix <= x1; ++ix, ++column) {
+          if (iz < (*column)[0] || iz > (*column)[1]) continue;
+          const int64_t slot = Find(Key(ix, iy, iz));
+          if (slot >= 0) cached_ranges_.emplace_back(begin_[slot], end_[slot]);
+        }
+      }
+    }
+    cached_box_ = box;
+  }
+  return cached_ranges_;
+}
+
 void SurfelIndex::Query(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
                         std::vector<uint32_t>& out) const {
   out.clear();

@@ -26,6 +26,7 @@
 #include <climits>
 #include <cmath>
 #include <cstdint>
+#include <span>
 #include <utility>
 #include <vector>
 
@@ -79,13 +80,18 @@ class SurfelIndex {
   // value given to the state's d_mm[id[k]] (and note the move as ever).
   float* cell_d() { return d_.data(); }
 
-  // The same superset as Query without copying it: calls f(begin, end) with the cell-order
-  // positions [begin, end) of each occupied cell, in the order Query appends them.
+  // The same superset as Query without copying it: the cell-order positions [begin, end) of
+  // each occupied cell, in the order Query appends them (valid until the next call or rebuild).
   // Consecutive contact points mostly query the same cells: the occupied cells of the last cell
   // box are kept, which saves the hash probes (cache misses in a table of 2 slots per surfel).
   // Allocates only while that list grows to the largest box seen.
+  using Range = std::pair<uint32_t, uint32_t>;
+  std::span<const Range> CandidateRanges(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi);
+  // The same, as f(begin, end) for each range.
   template <class F>
-  void ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi, F&& f);
+  void ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi, F&& f) {
+    for (const auto& [begin, end] : CandidateRanges(lo, hi)) f(size_t{begin}, size_t{end});
+  }
 
   // An axis-aligned box in W, mm.
   struct Box {
@@ -163,7 +169,7 @@ class SurfelIndex {
   // The last cell box that ForEachCandidateRange probed ({x0, y0, z0, x1, y1, z1}; x1 < x0 when
   // none since the last build) and the id ranges [begin, end) of its occupied cells, in order.
   std::array<int64_t, 6> cached_box_{0, 0, 0, -1, -1, -1};
-  std::vector<std::pair<uint32_t, uint32_t>> cached_ranges_;
+  std::vector<Range> cached_ranges_;
   // The hierarchy: node 0 is the root (none if empty); a leaf is one occupied cell (its id range
   // [first, last)), an inner node has children first and last.
   // Grinding moves a point along -n only: by up to `moved` mm, its box grows by moved * down
@@ -205,48 +211,6 @@ void SurfelIndex::ForEachCellWhere(Keep&& keep, F&& f) const {
       stack[top++] = node.first;
     }
   }
-}
-
-template <class F>
-void SurfelIndex::ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
-                                        F&& f) {
-  const std::array<int64_t, 6> box = CellBox(lo, hi);
-  const auto [x0, y0, z0, x1, y1, z1] = box;
-  if (box != cached_box_) {
-    cached_ranges_.clear();
-    // Each column's occupied layers first, then the cells in Query's order (z, y, x).
-    box_columns_.clear();
-    for (int64_t iy = y0; iy <= y1; ++iy) {
-      for (int64_t ix = x0; ix <= x1; ++ix) {
-        std::array<int32_t, 2> layers{0, -1};  // none
-        if (!columns_ok_) {
-          layers = {INT32_MIN, INT32_MAX};
-        } else {
-          const uint64_t column = Key(ix, iy, 0);
-          for (uint64_t slot = Mix(column) & col_mask_;; slot = (slot + 1) & col_mask_) {
-            if (col_keys_[slot] == column) {
-              layers = {col_z0_[slot], col_z1_[slot]};
-              break;
-            }
-            if (col_keys_[slot] == kEmpty) break;
-          }
-        }
-        box_columns_.push_back(layers);
-      }
-    }
-    for (int64_t iz = z0; iz <= z1; ++iz) {
-      const std::array<int32_t, 2>* column = box_columns_.data();
-      for (int64_t iy = y0; iy <= y1; ++iy) {
-        for (int64_t ix = x0; ix <= x1; ++ix, ++column) {
-          if (iz < (*column)[0] || iz > (*column)[1]) continue;
-          const int64_t slot = Find(Key(ix, iy, iz));
-          if (slot >= 0) cached_ranges_.emplace_back(begin_[slot], end_[slot]);
-        }
-      }
-    }
-    cached_box_ = box;
-  }
-  for (const auto& [begin, end] : cached_ranges_) f(size_t{begin}, size_t{end});
 }
 
 }  // namespace surfgrind::sim
