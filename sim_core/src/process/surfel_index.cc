@@ -105,6 +105,7 @@ void SurfelIndex::Build(const SurfelState& state) {
       end_[slot] = 0;
     }
     ++end_[slot];
+    surfel_key_[i] = slot;  // the key is in the table now: keep where, for the placement
   }
   uint32_t at = 0;
   for (size_t slot = 0; slot < keys_.size(); ++slot) {
@@ -113,10 +114,7 @@ void SurfelIndex::Build(const SurfelState& state) {
     at += end_[slot];
     end_[slot] = begin_[slot];  // the fill cursor; ends at begin + count
   }
-  for (size_t i = 0; i < n; ++i) {
-    const int64_t slot = Find(surfel_key_[i]);
-    ids_[end_[slot]++] = static_cast<uint32_t>(i);
-  }
+  for (size_t i = 0; i < n; ++i) ids_[end_[surfel_key_[i]]++] = static_cast<uint32_t>(i);
   for (size_t k = 0; k < n; ++k) {
     const uint32_t i = ids_[k];
     p_x_[k] = model_.p_WB[i].x();

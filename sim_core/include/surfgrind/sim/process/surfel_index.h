@@ -154,7 +154,7 @@ class SurfelIndex {
   std::vector<uint64_t> keys_;
   std::vector<uint32_t> begin_, end_;
   std::vector<uint32_t> ids_;
-  std::vector<uint64_t> surfel_key_;  // scratch for the build
+  std::vector<uint64_t> surfel_key_;  // scratch for the build: each surfel's cell key, then slot
   std::vector<float> d_build_;        // each surfel's displacement when the index was built
   SurfelArray<float> p_x_, p_y_, p_z_, n_x_, n_y_, n_z_, d_;  // in cell order (see CellOrder)
   uint64_t mask_ = 0;
