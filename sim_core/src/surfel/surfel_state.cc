@@ -120,7 +120,19 @@ void UpdateDisplacedNormals(const WorkpieceModel& model, SurfelState& state,
       add(model.extra_dependents[k]);
     }
   }
-  for (uint32_t i : scratch) state.n_WD[i] = DisplacedNormal(model, state, i);
+  // Each surfel once (the stamps), each from the displacements alone: the lanes of work are
+  // independent, so a long list (the end of a program) uses every core, as the first one does.
+  constexpr size_t kGrain = 4096;
+  if (scratch.size() < 4 * kGrain) {
+    for (uint32_t i : scratch) state.n_WD[i] = DisplacedNormal(model, state, i);
+    return;
+  }
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, scratch.size(), kGrain),
+                    [&](const tbb::blocked_range<size_t>& r) {
+                      for (size_t k = r.begin(); k < r.end(); ++k) {
+                        state.n_WD[scratch[k]] = DisplacedNormal(model, state, scratch[k]);
+                      }
+                    });
 }
 
 }  // namespace surfgrind::sim
