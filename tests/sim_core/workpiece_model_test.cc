@@ -295,6 +295,34 @@ TEST(WorkpieceModel, LocalNormalUpdateEqualsAFullRecompute) {
   EXPECT_GT(tilted, changed.size() / 2);  // the dent really tilts the normals
 }
 
+TEST(WorkpieceModel, StampedNormalUpdateOfALongListEqualsAFullRecompute) {
+  // The stamped update (each surfel once) hands a long list to every core: the result must be
+  // the full recompute's, bit for bit. 100 x 50 mm at 0.25 mm, a dent over about 40,000 surfels.
+  const auto m = Build(testing::Plate(100, 50), 0.25, Uniform(0.2), 0.25);
+  SurfelState local = MakeSurfelState(*m);
+  std::vector<uint32_t> changed;
+  for (uint32_t i = 0; i < m->size(); ++i) {
+    const Eigen::Vector3f p = m->p_WB[i];
+    const float r2 = (p - Eigen::Vector3f(40, 25, 0)).squaredNorm();
+    if (r2 < 400) {
+      local.d_mm[i] -= 0.15f * (1 - r2 / 400);
+      changed.push_back(i);
+    }
+  }
+  ASSERT_GT(changed.size(), 20000u);  // past the serial path's limit
+  std::vector<uint32_t> scratch;
+  NormalStamps stamps;
+  UpdateDisplacedNormals(*m, local, changed, scratch, stamps);
+  SurfelState full = local;
+  ComputeDisplacedNormals(*m, full);
+  size_t tilted = 0;
+  for (size_t i = 0; i < m->size(); ++i) {
+    ASSERT_EQ(local.n_WD[i], full.n_WD[i]) << "surfel " << i;
+    tilted += full.n_WD[i].z() < 0.99999f;
+  }
+  EXPECT_GT(tilted, changed.size() / 2);
+}
+
 // A disc of radius 10 in the plane z = 0, given as a trimmed square (test-only patch).
 class DiscPatch final : public SurfacePatch {
  public:
