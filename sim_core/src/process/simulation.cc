@@ -214,7 +214,12 @@ void ProcessSimulation::FindFreeEdges() {
       if (std::isfinite(d0)) chunk.reach_mm = std::max(chunk.reach_mm, std::abs(d0));
     }
     edge_chunks_.push_back(chunk);
+    for (int a = 0; a < 3; ++a) {
+      edge_lo_[a].push_back(chunk.lo[a] - chunk.reach_mm);
+      edge_hi_[a].push_back(chunk.hi[a] + chunk.reach_mm);
+    }
   }
+  edge_meets_.assign(edge_chunks_.size(), 0);
   // A cell the radius reaches from a point at the edge lies within the radius of the edge line,
   // and so within the radius plus half their interval (at most a spacing) of an edge point.
   edge_reach_mm_ = gridding_radius_mm_ + spacing_mm_;
@@ -237,13 +242,22 @@ void ProcessSimulation::CollectFreeEdges(const Eigen::Matrix3f& R_CW, const Eige
   edge_uy_.clear();
   const float moved = static_cast<float>(index_.moved_mm()) + 1e-3f;
   const Eigen::Vector3f z_C = R_CW.row(2).transpose();
-  for (size_t c = 0; c < edge_chunks_.size(); ++c) {
-    const EdgeChunk& chunk = edge_chunks_[c];
-    const float grow = chunk.reach_mm + moved;
-    if ((chunk.lo.array() - grow > hi_W.array()).any() ||
-        (chunk.hi.array() + grow < lo_W.array()).any()) {
-      continue;
+  // Which chunks' boxes, grown by the move, meet the search box: all of them at once, in lanes.
+  const size_t chunks = edge_chunks_.size();
+  {
+    const float* lo[3] = {edge_lo_[0].data(), edge_lo_[1].data(), edge_lo_[2].data()};
+    const float* hi[3] = {edge_hi_[0].data(), edge_hi_[1].data(), edge_hi_[2].data()};
+    uint8_t* meets = edge_meets_.data();
+    const float x0 = lo_W.x() - moved, y0 = lo_W.y() - moved, z0 = lo_W.z() - moved;
+    const float x1 = hi_W.x() + moved, y1 = hi_W.y() + moved, z1 = hi_W.z() + moved;
+    for (size_t c = 0; c < chunks; ++c) {
+      // As negations: a NaN bound keeps the chunk (the points' exact test decides).
+      meets[c] = !(lo[0][c] > x1) & !(hi[0][c] < x0) & !(lo[1][c] > y1) & !(hi[1][c] < y0) &
+                 !(lo[2][c] > z1) & !(hi[2][c] < z0);
     }
+  }
+  for (size_t c = 0; c < chunks; ++c) {
+    if (!edge_meets_[c]) continue;
     const size_t end = std::min(edge_id_.size(), (c + 1) * kEdgeChunk);
     for (size_t k = c * kEdgeChunk; k < end; ++k) {
       const uint32_t i = edge_id_[k];

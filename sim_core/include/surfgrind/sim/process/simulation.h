@@ -4,6 +4,7 @@
 #pragma once
 
 #include <Eigen/Core>
+#include <array>
 #include <functional>
 #include <memory>
 #include <span>
@@ -194,6 +195,10 @@ class ProcessSimulation {
   std::vector<uint32_t> edge_id_;
   std::vector<Eigen::Vector3f> edge_inward_;
   std::vector<EdgeChunk> edge_chunks_;
+  // The chunks' boxes grown by their reach, per axis (structure-of-arrays: the step tests them
+  // all in lanes), and which meet the step's search box.
+  std::array<std::vector<float>, 3> edge_lo_, edge_hi_;
+  std::vector<uint8_t> edge_meets_;
   std::vector<float> edge_x_, edge_y_, edge_ux_, edge_uy_;
   std::vector<float> edge_d2_;
   std::vector<uint8_t> edge_inside_;
