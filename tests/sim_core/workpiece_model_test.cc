@@ -270,57 +270,50 @@ TEST(WorkpieceModel, NearestStockWinsAndATieGoesToTheStockSide) {
   for (float d : mt->d0_mm) EXPECT_NEAR(d, 0.25, kFloatTol);
 }
 
-TEST(WorkpieceModel, LocalNormalUpdateEqualsAFullRecompute) {
-  const auto m = Build(testing::Plate(20, 10), 0.5, Uniform(0.2), 0.2);
-  SurfelState local = MakeSurfelState(*m);
+// Dents the model's state by `depth` (mm, a paraboloid of radius r about `centre`), updates the
+// displaced normals of the dented surfels locally (with stamps or without), and requires every
+// normal to equal a full recompute's; returns how many surfels were dented.
+size_t DentAndCompareWithAFullRecompute(const WorkpieceModel& m, const Eigen::Vector3f& centre,
+                                        float r, float depth, bool stamped) {
+  SurfelState local = MakeSurfelState(m);
   std::vector<uint32_t> changed;
-  for (uint32_t i = 0; i < m->size(); ++i) {
-    const Eigen::Vector3f p = m->p_WB[i];
-    const float r2 = (p - Eigen::Vector3f(2, 3, 0)).squaredNorm();  // touches the x = 0 edge
-    if (r2 < 9) {
-      local.d_mm[i] -= 0.05f * (1 - r2 / 9);
+  for (uint32_t i = 0; i < m.size(); ++i) {
+    const float r2 = (m.p_WB[i] - centre).squaredNorm() / (r * r);
+    if (r2 < 1) {
+      local.d_mm[i] -= depth * (1 - r2);
       changed.push_back(i);
     }
   }
-  ASSERT_FALSE(changed.empty());
   std::vector<uint32_t> scratch;
-  UpdateDisplacedNormals(*m, local, changed, scratch);
+  NormalStamps stamps;
+  if (stamped) {
+    UpdateDisplacedNormals(m, local, changed, scratch, stamps);
+  } else {
+    UpdateDisplacedNormals(m, local, changed, scratch);
+  }
   SurfelState full = local;
-  ComputeDisplacedNormals(*m, full);
+  ComputeDisplacedNormals(m, full);
   size_t tilted = 0;
-  for (size_t i = 0; i < m->size(); ++i) {
+  for (size_t i = 0; i < m.size(); ++i) {
     EXPECT_EQ(local.n_WD[i], full.n_WD[i]) << "surfel " << i;
     tilted += full.n_WD[i].z() < 0.99999f;
   }
   EXPECT_GT(tilted, changed.size() / 2);  // the dent really tilts the normals
+  return changed.size();
+}
+
+TEST(WorkpieceModel, LocalNormalUpdateEqualsAFullRecompute) {
+  const auto m = Build(testing::Plate(20, 10), 0.5, Uniform(0.2), 0.2);
+  // Touches the x = 0 edge.
+  EXPECT_GT(DentAndCompareWithAFullRecompute(*m, {2, 3, 0}, 3, 0.05f, false), 0u);
 }
 
 TEST(WorkpieceModel, StampedNormalUpdateOfALongListEqualsAFullRecompute) {
   // The stamped update (each surfel once) hands a long list to every core: the result must be
-  // the full recompute's, bit for bit. 100 x 50 mm at 0.25 mm, a dent over about 40,000 surfels.
+  // the full recompute's, bit for bit. 100 x 50 mm at 0.25 mm, a dent over 20,000 surfels, past
+  // the serial path's limit.
   const auto m = Build(testing::Plate(100, 50), 0.25, Uniform(0.2), 0.25);
-  SurfelState local = MakeSurfelState(*m);
-  std::vector<uint32_t> changed;
-  for (uint32_t i = 0; i < m->size(); ++i) {
-    const Eigen::Vector3f p = m->p_WB[i];
-    const float r2 = (p - Eigen::Vector3f(40, 25, 0)).squaredNorm();
-    if (r2 < 400) {
-      local.d_mm[i] -= 0.15f * (1 - r2 / 400);
-      changed.push_back(i);
-    }
-  }
-  ASSERT_GT(changed.size(), 20000u);  // past the serial path's limit
-  std::vector<uint32_t> scratch;
-  NormalStamps stamps;
-  UpdateDisplacedNormals(*m, local, changed, scratch, stamps);
-  SurfelState full = local;
-  ComputeDisplacedNormals(*m, full);
-  size_t tilted = 0;
-  for (size_t i = 0; i < m->size(); ++i) {
-    ASSERT_EQ(local.n_WD[i], full.n_WD[i]) << "surfel " << i;
-    tilted += full.n_WD[i].z() < 0.99999f;
-  }
-  EXPECT_GT(tilted, changed.size() / 2);
+  EXPECT_GT(DentAndCompareWithAFullRecompute(*m, {40, 25, 0}, 20, 0.15f, true), 20000u);
 }
 
 // A disc of radius 10 in the plane z = 0, given as a trimmed square (test-only patch).
