@@ -14,8 +14,8 @@ SurfelIndex::SurfelIndex(const WorkpieceModel& model, const SurfelState& state, 
     const Eigen::Vector3f q = state.DisplacedPoint(model, i);
     lo = lo.cwiseMin(q);
     reach = reach.cwiseMax(model.n_W[i].cwiseAbs());
-    if (std::isfinite(q.cwiseAbs().maxCoeff()))
-      largest = std::max(largest, q.cwiseAbs().maxCoeff());
+    const float size = q.cwiseAbs().maxCoeff();
+    if (std::isfinite(size)) largest = std::max(largest, size);
   }
   // NaN normals (none in a valid model) would give no reach: then every axis moves fully.
   for (int axis = 0; axis < 3; ++axis) {
