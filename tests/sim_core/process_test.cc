@@ -8,6 +8,7 @@
 #include <bit>
 #include <cmath>
 #include <cstdio>
+#include <numbers>
 #include <random>
 
 #include "sim_core/test_shapes.h"
@@ -641,6 +642,45 @@ TEST(Process, TheVectorVersionsReadTheRemovalGridsEdgesBitForBit) {
     }
     LimitVectorIsa(before);
     EXPECT_EQ(edge_cells_removing, 2 * (64 + 64) - 4) << "cap " << static_cast<int>(cap);
+    if (first.empty()) {
+      first.assign(state.d_mm.begin(), state.d_mm.end());
+      continue;
+    }
+    size_t differ = 0;
+    for (size_t i = 0; i < first.size(); ++i) {
+      differ += std::bit_cast<uint32_t>(first[i]) != std::bit_cast<uint32_t>(state.d_mm[i]);
+    }
+    EXPECT_EQ(differ, 0u) << "cap " << static_cast<int>(cap);
+  }
+}
+
+TEST(Process, TheVectorVersionsLowerTheSameBitsUnderATurnedWheel) {
+  // The 16-lane scan reads the removal of sixteen surfels from three grid rows when they fit
+  // (two surfel rows of an index cell lie across the grid's rows), else by gathers. Turned
+  // 35 degrees about its normal, the wheel's grid runs across the surfel rows: a row of eight
+  // surfels spans three grid rows, so the gathers serve; the plate pass above, with the grid
+  // along the rows, takes the row reads. Every surfel's displacement must be the same bits
+  // under each cap.
+  const auto m = Build(testing::Plate(), 0.25, 0.2);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  std::vector<PathPoint> path(2);
+  const Eigen::Quaterniond turned(
+      Eigen::AngleAxisd(35 * std::numbers::pi / 180, Eigen::Vector3d::UnitZ()));
+  for (int k = 0; k < 2; ++k) {
+    path[k].p_WC = Eigen::Vector3d(30 + 40 * k, 20 + 10 * k, 0.2);
+    path[k].q_WC = turned;
+    path[k].force_n = 20;
+  }
+  const auto points = Densify(path, {0.25, 0.5});
+  std::vector<float> first;
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
+    const VectorIsa before = LimitVectorIsa(cap);
+    SurfelState state = MakeSurfelState(*m);
+    ProcessSimulation sim(*m, state, wheel, ProcessSpec{});
+    for (size_t k = 0; k < points.size(); ++k) sim.Step(points[k], static_cast<int>(k));
+    LimitVectorIsa(before);
+    EXPECT_GT(sim.removed_volume_mm3(), 1.0) << "cap " << static_cast<int>(cap);
     if (first.empty()) {
       first.assign(state.d_mm.begin(), state.d_mm.end());
       continue;

@@ -121,7 +121,9 @@ ProcessSimulation::ProcessSimulation(const WorkpieceModel& model, SurfelState& s
   pressure_.assign(cells, 0.0f);
   removal_.assign(cells, 0.0f);
   removal_read_.assign(cells, 0.0f);
-  removal_padded_.assign(static_cast<size_t>(grid_.nx + 2) * (grid_.ny + 2), 0.0f);
+  // One row and sixteen floats past the padded grid: the 16-lane scan's row loads (whose lanes
+  // past the rows it needs are never used).
+  removal_padded_.assign(static_cast<size_t>(grid_.nx + 2) * (grid_.ny + 3) + 16, 0.0f);
   mask_.assign(cells, 0);
   gridding_.cell_start.assign(cells + 1, 0);
   gridding_.cursor.reserve(cells);
@@ -1008,8 +1010,9 @@ struct RemovalScan {
   float hub_z, coll_c2, coll_c0;
   const float* removal;  // the removal grid, nx * ny, cell (i, j) at i + nx j
   // The same with its edge cells repeated around it, (nx + 2) x (ny + 2), cell (i, j) at
-  // (i + 1) + (nx + 2) (j + 1), valid in the removing cells' rows (the 16-lane scan reads the
-  // two columns of a row pair as one 64-bit lane, with no clamping).
+  // (i + 1) + (nx + 2) (j + 1), valid in the removing cells' rows (the 16-lane scan reads it
+  // with no clamping: sixteen columns of three rows, or two columns of a row pair as one 64-bit
+  // lane). One more row and sixteen floats are allocated for the row reads' unused lanes.
   const float* removal_padded;
   int nx, ny;
   const uint32_t* local_pos;  // each local surfel's position in the index's cell order
@@ -1161,6 +1164,41 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"  // GCC bug 105593, as above
+// The removal values of cells (pi - 1, pj - 1), (pi, pj - 1), (pi - 1, pj) and (pi, pj) of the
+// lanes (padded indices, RemovalScan::removal_padded with rows of `row` floats) that fit the
+// window of the first of `lanes`: sixteen columns from three left of its own, and its row and the
+// two below. Returns the lanes that fit (of `lanes`); the others' values are meaningless. Every
+// read lies in the padded grid's allocation; rows no fitting lane reads may be stale.
+struct RemovalQuad {
+  __m512 r00, r10, r01, r11;
+};
+SURFGRIND_AVX512 inline __attribute__((always_inline)) __mmask16 RemovalWindow(
+    const float* padded, int row, __m512i pi, __m512i pj, __mmask16 lanes, RemovalQuad& q) {
+  const __m512i one = _mm512_set1_epi32(1);
+  const __m512i first = _mm512_set1_epi32(static_cast<int>(__builtin_ctz(lanes)));
+  const __m512i base_i =
+      _mm512_max_epi32(_mm512_sub_epi32(_mm512_permutexvar_epi32(first, pi), _mm512_set1_epi32(3)),
+                       _mm512_setzero_si512());
+  const __m512i base_j = _mm512_permutexvar_epi32(first, pj);
+  const __m512i off_i = _mm512_sub_epi32(pi, base_i), off_j = _mm512_sub_epi32(pj, base_j);
+  // Unsigned: a lane left of or above the window is out too.
+  const __mmask16 out = _mm512_mask_cmpgt_epu32_mask(lanes, off_i, _mm512_set1_epi32(14)) |
+                        _mm512_mask_cmpgt_epu32_mask(lanes, off_j, one);
+  const float* top =
+      padded + static_cast<ptrdiff_t>(_mm_cvtsi128_si32(_mm512_castsi512_si128(base_j))) * row +
+      _mm_cvtsi128_si32(_mm512_castsi512_si128(base_i));
+  const __m512 row_a = _mm512_loadu_ps(top), row_b = _mm512_loadu_ps(top + row);
+  const __m512 row_c = _mm512_loadu_ps(top + 2 * row);
+  // Index bit 4 picks the second table: the lane's own row (or the one below) of the two.
+  const __m512i idx = _mm512_add_epi32(off_i, _mm512_slli_epi32(off_j, 4));
+  const __m512i idx1 = _mm512_add_epi32(idx, one);
+  q.r00 = _mm512_permutex2var_ps(row_a, idx, row_b);
+  q.r10 = _mm512_permutex2var_ps(row_a, idx1, row_b);
+  q.r01 = _mm512_permutex2var_ps(row_b, idx, row_c);
+  q.r11 = _mm512_permutex2var_ps(row_b, idx1, row_c);
+  return lanes & static_cast<__mmask16>(~out);
+}
+
 // Sixteen at a time (AVX-512): the same operations in the same order, packed by compresses.
 // Reads up to 15 lanes past n.
 SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const float* zs,
@@ -1218,27 +1256,49 @@ SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const 
     j0 = _mm512_mask_sub_epi32(j0, _mm512_cmp_ps_mask(v, zero, _CMP_LT_OQ), j0, ione);
     const __m512 fu = _mm512_sub_ps(u, _mm512_cvtepi32_ps(i0));
     const __m512 fv = _mm512_sub_ps(v, _mm512_cvtepi32_ps(j0));
-    // The padded grid holds what the clamped indices read (the scalar scan's), so the pair of
-    // columns i0, i0 + 1 of each row is one 64-bit read: half the gathered elements. Lanes off
-    // the grid or out of the box read nothing and are dropped.
-    const __m512i at = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_add_epi32(j0, ione), pad_row),
-                                        _mm512_add_epi32(i0, ione));
-    const __m256i at_lo = _mm512_castsi512_si256(at), at_hi = _mm512_extracti32x8_epi32(at, 1);
-    const __m256i at_lo_b = _mm256_add_epi32(at_lo, pad_row8);
-    const __m256i at_hi_b = _mm256_add_epi32(at_hi, pad_row8);
-    const __mmask8 sel_lo = static_cast<__mmask8>(sel), sel_hi = static_cast<__mmask8>(sel >> 8);
-    const __m512 a_lo =
-        _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_lo, at_lo, f.removal_padded, 4));
-    const __m512 a_hi =
-        _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_hi, at_hi, f.removal_padded, 4));
-    const __m512 b_lo = _mm512_castsi512_ps(
-        _mm512_mask_i32gather_epi64(izero, sel_lo, at_lo_b, f.removal_padded, 4));
-    const __m512 b_hi = _mm512_castsi512_ps(
-        _mm512_mask_i32gather_epi64(izero, sel_hi, at_hi_b, f.removal_padded, 4));
-    const __m512 r00 = _mm512_permutex2var_ps(a_lo, evens, a_hi);
-    const __m512 r10 = _mm512_permutex2var_ps(a_lo, odds, a_hi);
-    const __m512 r01 = _mm512_permutex2var_ps(b_lo, evens, b_hi);
-    const __m512 r11 = _mm512_permutex2var_ps(b_lo, odds, b_hi);
+    // The padded grid holds what the clamped indices read (the scalar scan's): cell (i0, j0) of
+    // a lane is padded column i0 + 1 of padded row j0 + 1. Lanes off the grid or out of the box
+    // read nothing (or what no lane uses) and are dropped.
+    const __m512i pi = _mm512_add_epi32(i0, ione), pj = _mm512_add_epi32(j0, ione);
+    __m512 r00, r10, r01, r11;
+    // Sixteen surfels in cell order mostly lie in two rows of one index cell, or of two: each
+    // cell's lanes then fit a window of sixteen columns of three rows, and the four values are
+    // permutes of its three row loads. Otherwise gathers.
+    RemovalQuad a, b;
+    const __mmask16 fits_a = RemovalWindow(f.removal_padded, f.nx + 2, pi, pj, sel, a);
+    const __mmask16 rest = sel & static_cast<__mmask16>(~fits_a);
+    if (rest == 0) {
+      r00 = a.r00;
+      r10 = a.r10;
+      r01 = a.r01;
+      r11 = a.r11;
+    } else if (RemovalWindow(f.removal_padded, f.nx + 2, pi, pj, rest, b) == rest) {
+      r00 = _mm512_mask_mov_ps(a.r00, rest, b.r00);
+      r10 = _mm512_mask_mov_ps(a.r10, rest, b.r10);
+      r01 = _mm512_mask_mov_ps(a.r01, rest, b.r01);
+      r11 = _mm512_mask_mov_ps(a.r11, rest, b.r11);
+    } else {
+      // The pair of columns i0, i0 + 1 of each row is one 64-bit read: half the elements.
+      const __m512i at = _mm512_add_epi32(_mm512_mullo_epi32(pj, pad_row), pi);
+      const __m256i at_lo = _mm512_castsi512_si256(at), at_hi = _mm512_extracti32x8_epi32(at, 1);
+      const __m256i at_lo_b = _mm256_add_epi32(at_lo, pad_row8);
+      const __m256i at_hi_b = _mm256_add_epi32(at_hi, pad_row8);
+      const __mmask8 sel_lo = static_cast<__mmask8>(sel);
+      const __mmask8 sel_hi = static_cast<__mmask8>(sel >> 8);
+      const float* g = f.removal_padded;
+      const __m512 a_lo =
+          _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_lo, at_lo, g, 4));
+      const __m512 a_hi =
+          _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_hi, at_hi, g, 4));
+      const __m512 b_lo =
+          _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_lo, at_lo_b, g, 4));
+      const __m512 b_hi =
+          _mm512_castsi512_ps(_mm512_mask_i32gather_epi64(izero, sel_hi, at_hi_b, g, 4));
+      r00 = _mm512_permutex2var_ps(a_lo, evens, a_hi);
+      r10 = _mm512_permutex2var_ps(a_lo, odds, a_hi);
+      r01 = _mm512_permutex2var_ps(b_lo, evens, b_hi);
+      r11 = _mm512_permutex2var_ps(b_lo, odds, b_hi);
+    }
     const __m512 gu = _mm512_sub_ps(one, fu), gv = _mm512_sub_ps(one, fv);
     __m512 dh = _mm512_mul_ps(_mm512_mul_ps(gu, gv), r00);
     dh = _mm512_add_ps(dh, _mm512_mul_ps(_mm512_mul_ps(fu, gv), r10));
