@@ -998,6 +998,57 @@ void RemovalLinear(const float* p, size_t n, double k, float* removal) {
   }
 }
 
+// The box of the cells that remove (removal > 0): columns [imin, imax], rows [jmin, jmax];
+// imax = jmax = -1 when none does.
+struct RemovingCells {
+  int imin, imax, jmin, jmax;
+};
+RemovingCells FindRemovingCellsScalar(const float* removal, int nx, int ny) {
+  RemovingCells b{nx, -1, ny, -1};
+  for (int jc = 0; jc < ny; ++jc) {
+    const float* row = removal + static_cast<size_t>(nx) * jc;
+    int any = 0;
+    for (int ic = 0; ic < nx; ++ic) any |= row[ic] > 0;
+    if (!any) continue;
+    b.jmin = std::min(b.jmin, jc);
+    b.jmax = jc;
+    int first = 0, last = nx - 1;
+    while (!(row[first] > 0)) ++first;
+    while (!(row[last] > 0)) --last;
+    b.imin = std::min(b.imin, first);
+    b.imax = std::max(b.imax, last);
+  }
+  return b;
+}
+// Sixteen cells at a time: each row's first and last removing cell from the compare masks.
+SURFGRIND_AVX512 RemovingCells FindRemovingCellsAvx512(const float* removal, int nx, int ny) {
+  RemovingCells b{nx, -1, ny, -1};
+  const __m512 zero = _mm512_setzero_ps();
+  for (int jc = 0; jc < ny; ++jc) {
+    const float* row = removal + static_cast<size_t>(nx) * jc;
+    int first = nx, last = -1;
+    for (int ic = 0; ic < nx; ic += 16) {
+      const __mmask16 lanes =
+          nx - ic >= 16 ? __mmask16{0xffff} : static_cast<__mmask16>((1u << (nx - ic)) - 1);
+      const unsigned pos =
+          _mm512_mask_cmp_ps_mask(lanes, _mm512_maskz_loadu_ps(lanes, row + ic), zero, _CMP_GT_OQ);
+      if (pos == 0) continue;
+      first = std::min(first, ic + __builtin_ctz(pos));
+      last = ic + 31 - __builtin_clz(pos);
+    }
+    if (last < 0) continue;
+    b.jmin = std::min(b.jmin, jc);
+    b.jmax = jc;
+    b.imin = std::min(b.imin, first);
+    b.imax = std::max(b.imax, last);
+  }
+  return b;
+}
+RemovingCells FindRemovingCells(const float* removal, int nx, int ny) {
+  return VectorIsaInUse() == VectorIsa::kAvx512 ? FindRemovingCellsAvx512(removal, nx, ny)
+                                                : FindRemovingCellsScalar(removal, nx, ny);
+}
+
 // The removal's scan over the local surfels. Lowering needs the bilinear read of the removal
 // grid, which is non-zero only for surfels next to a removing cell (in the removing cells' box)
 // and on the grid; the collision tests only for surfels that may collide (above hub_z, or off
@@ -1453,20 +1504,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     }
   }
   const float* const removal_read = RemovalForReading();
-  int imin = nx, imax = -1, jmin = ny, jmax = -1;
-  for (int jc = 0; jc < ny; ++jc) {
-    const float* row = removal_read + static_cast<size_t>(nx) * jc;
-    int any = 0;
-    for (int ic = 0; ic < nx; ++ic) any |= row[ic] > 0;
-    if (!any) continue;
-    jmin = std::min(jmin, jc);
-    jmax = jc;
-    int first = 0, last = nx - 1;
-    while (!(row[first] > 0)) ++first;
-    while (!(row[last] > 0)) --last;
-    imin = std::min(imin, first);
-    imax = std::max(imax, last);
-  }
+  const RemovingCells removing = FindRemovingCells(removal_read, nx, ny);
+  const int imin = removing.imin, imax = removing.imax, jmin = removing.jmin, jmax = removing.jmax;
   // Back to the surfels, by bilinear interpolation between cell centres: a surfel with
   // floor(u) in [imin - 1, imax] and floor(v) in [jmin - 1, jmax] reads a removing cell. The box
   // in C is widened by a hundredth of a cell against rounding; the exact test follows.
