@@ -1384,6 +1384,151 @@ void ScanRemoval(const float* xs, const float* ys, const float* zs, const float*
   ScanRemovalScalar(xs, ys, zs, cs, n, f, out);
 }
 
+// The lowering of the scan's listed surfels, in list order: each one's displacement falls by
+// its depth (in the state, by id, and in the index's cell order, by position), its removed
+// volume is summed, its last touch set, and it is listed for FlushNormals. Local pointers: the
+// uint8_t stores may alias anything reached through `this`.
+struct Lowering {
+  const float* lowered_mm;
+  const uint32_t* lowered_at;
+  size_t n;
+  const uint32_t* cell_id;  // the id of each cell-order position
+  float* d_cell;
+  const float* area;
+  float* d_state;
+  const float* d_build;
+  int32_t *first_touch, *last_touch;
+  uint8_t* dirty_flag;
+  uint32_t* dirty;
+  size_t dirty_count;
+  int32_t index;
+  // The volume in four running sums, entry c to sum c mod 4 (one would be a chain of dependent
+  // adds through every lowered surfel), added in a fixed order by the caller; the largest move
+  // since the index's build.
+  double volume[4] = {0, 0, 0, 0};
+  double moved = 0;
+};
+
+// Displaced normals are not needed inside a step (it works with the design normals); the surfel
+// is listed once, and FlushNormals brings it up to date once however many steps lowered it
+// before (a surfel stays under the wheel for tens of steps, and passes overlap). A branch, not a
+// branch-free append: the surfels under the wheel were mostly listed by earlier steps, and the
+// count would chain every iteration through a load. A listed surfel was lowered since the last
+// flush, so its first touch is set: only an unlisted one can be touched for the first time.
+inline void ListDirty(Lowering& w, uint32_t i) {
+  if (!w.dirty_flag[i]) {
+    w.dirty_flag[i] = 1;
+    w.dirty[w.dirty_count++] = i;
+    if (w.first_touch[i] < 0) w.first_touch[i] = w.index;
+  }
+}
+// Entry c: false if it is not lowered after all (off the grid: a depth of 0), else its removed
+// volume and its move since the build.
+inline bool LowerOne(Lowering& w, size_t c, double& volume, double& move) {
+  const float dd = w.lowered_mm[c];
+  if (!(dd > 0)) return false;
+  const uint32_t at = w.lowered_at[c];
+  const uint32_t i = w.cell_id[at];
+  const float d_new = w.d_state[i] - dd;
+  w.d_state[i] = d_new;
+  w.d_cell[at] = d_new;
+  volume = static_cast<double>(dd) * w.area[i];
+  move = static_cast<double>(w.d_build[i]) - d_new;
+  w.last_touch[i] = w.index;
+  ListDirty(w, i);
+  return true;
+}
+void LowerSurfelsScalar(Lowering& w) {
+  for (size_t c = 0; c < w.n; ++c) {
+    double volume, move;
+    if (!LowerOne(w, c, volume, move)) continue;
+    w.volume[c & 3] += volume;
+    w.moved = std::max(w.moved, move);
+  }
+}
+// Eight entries at a time where they are eight consecutive positions of eight consecutive ids
+// (a row of surfels in an index cell: most of them), all lowered; else entry by entry. The
+// same operations on each entry, and each volume sum adds its entries in the same order (the
+// eight products rotated into the sums' lanes), so the bits are the scalar loop's.
+__attribute__((target("avx2"))) void LowerSurfelsAvx2(Lowering& w) {
+  const __m256i iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  // Rotation r: sum lane L takes product (L - r) mod 4, as float lanes of a permute.
+  alignas(32) static constexpr int32_t kRotate[4][8] = {{0, 1, 2, 3, 4, 5, 6, 7},
+                                                        {6, 7, 0, 1, 2, 3, 4, 5},
+                                                        {4, 5, 6, 7, 0, 1, 2, 3},
+                                                        {2, 3, 4, 5, 6, 7, 0, 1}};
+  __m256d volume = _mm256_setzero_pd(), moved = _mm256_set1_pd(w.moved);
+  const __m256 zero = _mm256_setzero_ps();
+  const __m256i index = _mm256_set1_epi32(w.index);
+  constexpr uint64_t kAllListed = 0x0101010101010101ULL;
+  size_t c = 0;
+  while (c < w.n) {
+    bool run = c + 8 <= w.n;
+    uint32_t at0 = 0, i0 = 0;
+    __m256 dd = zero;
+    if (run) {
+      at0 = w.lowered_at[c];
+      const __m256i at = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(w.lowered_at + c));
+      dd = _mm256_loadu_ps(w.lowered_mm + c);
+      run = _mm256_movemask_epi8(_mm256_cmpeq_epi32(
+                at, _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(at0)), iota))) == -1 &&
+            _mm256_movemask_ps(_mm256_cmp_ps(dd, zero, _CMP_GT_OQ)) == 0xff;
+    }
+    if (run) {
+      i0 = w.cell_id[at0];
+      const __m256i ids = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(w.cell_id + at0));
+      run = _mm256_movemask_epi8(_mm256_cmpeq_epi32(
+                ids, _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(i0)), iota))) == -1;
+    }
+    if (!run) {
+      double v, move;
+      if (LowerOne(w, c, v, move)) {
+        // Into sum c mod 4 alone (+0 leaves the others' bits as they are).
+        const __m256d lane = _mm256_castsi256_pd(_mm256_cmpeq_epi64(
+            _mm256_setr_epi64x(0, 1, 2, 3), _mm256_set1_epi64x(static_cast<int64_t>(c & 3))));
+        volume = _mm256_add_pd(volume, _mm256_and_pd(_mm256_set1_pd(v), lane));
+        moved = _mm256_max_pd(_mm256_set1_pd(move), moved);  // std::max(moved, move)
+      }
+      ++c;
+      continue;
+    }
+    const __m256 d_new = _mm256_sub_ps(_mm256_loadu_ps(w.d_state + i0), dd);
+    _mm256_storeu_ps(w.d_state + i0, d_new);
+    _mm256_storeu_ps(w.d_cell + at0, d_new);
+    const __m256 area = _mm256_loadu_ps(w.area + i0), d_build = _mm256_loadu_ps(w.d_build + i0);
+    const __m256d v_lo = _mm256_mul_pd(_mm256_cvtps_pd(_mm256_castps256_ps128(dd)),
+                                       _mm256_cvtps_pd(_mm256_castps256_ps128(area)));
+    const __m256d v_hi = _mm256_mul_pd(_mm256_cvtps_pd(_mm256_extractf128_ps(dd, 1)),
+                                       _mm256_cvtps_pd(_mm256_extractf128_ps(area, 1)));
+    const __m256i rotate = _mm256_load_si256(reinterpret_cast<const __m256i*>(kRotate[c & 3]));
+    volume = _mm256_add_pd(
+        volume, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v_lo), rotate)));
+    volume = _mm256_add_pd(
+        volume, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v_hi), rotate)));
+    const __m256d m_lo = _mm256_sub_pd(_mm256_cvtps_pd(_mm256_castps256_ps128(d_build)),
+                                       _mm256_cvtps_pd(_mm256_castps256_ps128(d_new)));
+    const __m256d m_hi = _mm256_sub_pd(_mm256_cvtps_pd(_mm256_extractf128_ps(d_build, 1)),
+                                       _mm256_cvtps_pd(_mm256_extractf128_ps(d_new, 1)));
+    moved = _mm256_max_pd(m_lo, moved);
+    moved = _mm256_max_pd(m_hi, moved);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(w.last_touch + i0), index);
+    uint64_t listed;
+    std::memcpy(&listed, w.dirty_flag + i0, sizeof listed);
+    if (listed != kAllListed) {
+      for (uint32_t k = 0; k < 8; ++k) ListDirty(w, i0 + k);
+    }
+    c += 8;
+  }
+  _mm256_storeu_pd(w.volume, volume);
+  alignas(32) double m[4];
+  _mm256_store_pd(m, moved);
+  for (double x : m) w.moved = std::max(w.moved, x);
+}
+void LowerSurfels(Lowering& w) {
+  if (VectorIsaInUse() == VectorIsa::kBaseline) return LowerSurfelsScalar(w);
+  LowerSurfelsAvx2(w);
+}
+
 }  // namespace
 
 void GridPoints(std::span<const Eigen::Vector3f> points_C, const ContactGrid& grid,
@@ -1611,47 +1756,26 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
       ++out.collision_surfels;
     }
   }
-  // Lowering, in position order. Local pointers: the uint8_t stores below may alias anything
-  // reached through `this`.
-  const uint32_t* cell_id = cells_in_order.id;  // the id of each cell-order position
-  float* d_cell = index_.cell_d();
-  const float* area = model_.area_mm2.data();
-  float* d_state = state_.d_mm.data();
-  int32_t* first_touch = first_touch_.data();
-  int32_t* last_touch = last_touch_.data();
-  uint8_t* dirty_flag = dirty_flag_.data();
-  uint32_t* dirty = dirty_.data();
-  size_t dirty_count = dirty_count_;
-  const float* d_build = index_.d_build();
-  // The volume in four running sums (one would be a chain of dependent adds through every
-  // lowered surfel), added in a fixed order below; the largest move since the index's build.
-  double volume[4] = {0, 0, 0, 0};
-  double moved = 0;
-  for (size_t c = 0; c < lists.n_lowered; ++c) {
-    const float dd = lists.lowered_mm[c];
-    if (!(dd > 0)) continue;  // off the grid after all (above)
-    const uint32_t at = lists.lowered_at[c];
-    const uint32_t i = cell_id[at];
-    const float d_new = d_state[i] - dd;
-    d_state[i] = d_new;
-    d_cell[at] = d_new;
-    volume[c & 3] += static_cast<double>(dd) * area[i];
-    moved = std::max(moved, static_cast<double>(d_build[i]) - d_new);
-    last_touch[i] = index;
-    // Displaced normals are not needed inside a step (it works with the design normals); the
-    // surfel is listed once, and FlushNormals brings it up to date once however many steps
-    // lowered it before (a surfel stays under the wheel for tens of steps, and passes overlap).
-    // A branch, not a branch-free append: the surfels under the wheel were mostly listed by
-    // earlier steps, and the count would chain every iteration through a load. A listed surfel
-    // was lowered since the last flush, so its first touch is set: only an unlisted one can be
-    // touched for the first time.
-    if (!dirty_flag[i]) {
-      dirty_flag[i] = 1;
-      dirty[dirty_count++] = i;
-      if (first_touch[i] < 0) first_touch[i] = index;
-    }
-  }
-  dirty_count_ = dirty_count;
+  // Lowering, in position order.
+  Lowering lower;
+  lower.lowered_mm = lists.lowered_mm;
+  lower.lowered_at = lists.lowered_at;
+  lower.n = lists.n_lowered;
+  lower.cell_id = cells_in_order.id;
+  lower.d_cell = index_.cell_d();
+  lower.area = model_.area_mm2.data();
+  lower.d_state = state_.d_mm.data();
+  lower.d_build = index_.d_build();
+  lower.first_touch = first_touch_.data();
+  lower.last_touch = last_touch_.data();
+  lower.dirty_flag = dirty_flag_.data();
+  lower.dirty = dirty_.data();
+  lower.dirty_count = dirty_count_;
+  lower.index = index;
+  LowerSurfels(lower);
+  dirty_count_ = lower.dirty_count;
+  const double* volume = lower.volume;
+  const double moved = lower.moved;
   removed = (volume[0] + volume[1]) + (volume[2] + volume[3]);
   index_.NoteLargestMove(moved);
   CheckWheelBody(R_CW, p_WC, search, cr.approach_mm, out);
