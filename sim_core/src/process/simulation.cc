@@ -204,17 +204,25 @@ void ProcessSimulation::FindFreeEdges() {
   if (edge_id_.empty()) return;
   // Chunks of consecutive edge points, each with the box of its base points and the largest
   // displacement at the build: a displaced point lies within that plus the index's largest move
-  // of its base point.
-  for (size_t k0 = 0; k0 < edge_id_.size(); k0 += kEdgeChunk) {
+  // of its base point. A chunk follows one run along an edge: a jump of more than two spacings
+  // to the next point (the next edge, or another piece of boundary) ends it, else its box could
+  // span the part and meet every step's search box.
+  const float jump2 = static_cast<float>(4 * spacing_mm_ * spacing_mm_);
+  for (size_t k0 = 0; k0 < edge_id_.size();) {
     EdgeChunk chunk;
     chunk.lo = chunk.hi = model_.p_WB[edge_id_[k0]];
-    for (size_t k = k0; k < std::min(edge_id_.size(), k0 + kEdgeChunk); ++k) {
+    size_t k = k0;
+    for (; k < std::min(edge_id_.size(), k0 + kEdgeChunk); ++k) {
       const uint32_t i = edge_id_[k];
+      if (k > k0 && (model_.p_WB[i] - model_.p_WB[edge_id_[k - 1]]).squaredNorm() > jump2) break;
       chunk.lo = chunk.lo.cwiseMin(model_.p_WB[i]);
       chunk.hi = chunk.hi.cwiseMax(model_.p_WB[i]);
       const float d0 = model_.d0_mm[i];
       if (std::isfinite(d0)) chunk.reach_mm = std::max(chunk.reach_mm, std::abs(d0));
     }
+    chunk.begin = static_cast<uint32_t>(k0);
+    chunk.end = static_cast<uint32_t>(k);
+    k0 = k;
     edge_chunks_.push_back(chunk);
     for (int a = 0; a < 3; ++a) {
       edge_lo_[a].push_back(chunk.lo[a] - chunk.reach_mm);
@@ -260,8 +268,7 @@ void ProcessSimulation::CollectFreeEdges(const Eigen::Matrix3f& R_CW, const Eige
   }
   for (size_t c = 0; c < chunks; ++c) {
     if (!edge_meets_[c]) continue;
-    const size_t end = std::min(edge_id_.size(), (c + 1) * kEdgeChunk);
-    for (size_t k = c * kEdgeChunk; k < end; ++k) {
+    for (size_t k = edge_chunks_[c].begin; k < edge_chunks_[c].end; ++k) {
       const uint32_t i = edge_id_[k];
       const float d = state_.d_mm[i];
       if (!std::isfinite(d) || model_.n_W[i].dot(z_C) < 0.2f) continue;  // as the localisation

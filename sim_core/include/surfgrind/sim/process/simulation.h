@@ -187,10 +187,11 @@ class ProcessSimulation {
   // edges; empty if the part has none. Those under the wheel (in C), the nearest one's squared
   // distance and inward side per cell, the cells those reached, and the removal with ghost
   // values in masked cells beside removing ones (for the surfels' bilinear read only).
-  static constexpr size_t kEdgeChunk = 32;
+  static constexpr size_t kEdgeChunk = 32;  // edge points a chunk holds at most
   struct EdgeChunk {
-    Eigen::Vector3f lo, hi;  // the base points' box, W
-    float reach_mm = 0;      // the largest |displacement| at the build
+    Eigen::Vector3f lo, hi;       // the base points' box, W
+    float reach_mm = 0;           // the largest |displacement| at the build
+    uint32_t begin = 0, end = 0;  // its edge points [begin, end)
   };
   std::vector<uint32_t> edge_id_;
   std::vector<Eigen::Vector3f> edge_inward_;
