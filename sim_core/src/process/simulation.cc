@@ -1059,13 +1059,15 @@ RemovingCells FindRemovingCells(const float* removal, int nx, int ny) {
 // The removal's scan over the local surfels. Lowering needs the bilinear read of the removal
 // grid, which is non-zero only for surfels next to a removing cell (in the removing cells' box)
 // and on the grid; the collision tests only for surfels that may collide (above hub_z, or off
-// the grid and above the parabola z = c2 x^2 + c0 that bounds the cylinder's gap from below).
+// the grid within the wheel's width and above the parabola z = c2 x^2 + c0 that bounds the
+// cylinder's gap from below) or be off the grid after all (within a hair of its edge).
 struct RemovalScan {
   float box_x_lo, box_x_hi, box_y_lo, box_y_hi;
   float x0, y0, inv_dx, inv_dy;  // u = (x - x0) inv_dx - 0.5, v likewise
   float inside_u_max, inside_v_max;
   float u_max, v_max;  // on the grid: u, v in [-0.5, u_max] x [-0.5, v_max]
   float hub_z, coll_c2, coll_c0;
+  float half_width;      // the wheel's half width, rounded up: beside it nothing collides
   const float* removal;  // the removal grid, nx * ny, cell (i, j) at i + nx j
   // The same with its edge cells repeated around it, (nx + 2) x (ny + 2), cell (i, j) at
   // (i + 1) + (nx + 2) (j + 1), valid in the removing cells' rows (the 16-lane scan reads it
@@ -1095,10 +1097,13 @@ inline void ScanOne(const RemovalScan& f, uint32_t s, float qx, float qy, float 
   // Surely on the grid (a thousandth of a cell inside): only the hub can be hit there.
   const bool inside =
       (u >= -0.499f) & (v >= -0.499f) & (u <= f.inside_u_max) & (v <= f.inside_v_max);
-  const bool may = (qz > f.hub_z) | (!inside & (qz > qx * qx * f.coll_c2 + f.coll_c0));
+  const bool on_grid = (u >= -0.5f) & (v >= -0.5f) & (u <= f.u_max) & (v <= f.v_max);
+  // Off the grid, only material within the wheel's width can be in it; and a surfel within a
+  // hair of the grid's edge may be off it after all, in double (then not lowered).
+  const bool beside = (std::abs(qy) <= f.half_width) & (qz > qx * qx * f.coll_c2 + f.coll_c0);
+  const bool may = (qz > f.hub_z) | ((!inside) & (on_grid | beside));
   out.collide[out.n_collide] = s;
   out.n_collide += may;
-  const bool on_grid = (u >= -0.5f) & (v >= -0.5f) & (u <= f.u_max) & (v <= f.v_max);
   if (!(in_box & on_grid)) return;
   // u, v >= -0.5 here: truncation plus a correction is floor (no libm call on SSE2).
   const int i0 = static_cast<int>(u) - (u < 0), j0 = static_cast<int>(v) - (v < 0);
@@ -1139,6 +1144,8 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
   const __m256 u_max = _mm256_set1_ps(f.u_max), v_max = _mm256_set1_ps(f.v_max);
   const __m256 hub_z = _mm256_set1_ps(f.hub_z), c2 = _mm256_set1_ps(f.coll_c2);
   const __m256 c0 = _mm256_set1_ps(f.coll_c0), min_cos = _mm256_set1_ps(0.2f);
+  const __m256 half_width = _mm256_set1_ps(f.half_width);
+  const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
   const __m256 zero = _mm256_setzero_ps();
   const __m256i izero = _mm256_setzero_si256(), ione = _mm256_set1_epi32(1);
   const __m256i last_i = _mm256_set1_epi32(f.nx - 1), last_j = _mm256_set1_epi32(f.ny - 1);
@@ -1160,13 +1167,16 @@ __attribute__((target("avx2"))) void ScanRemovalAvx2(const float* xs, const floa
     inside = _mm256_and_ps(inside, _mm256_cmp_ps(u, in_u, _CMP_LE_OQ));
     inside = _mm256_and_ps(inside, _mm256_cmp_ps(v, in_v, _CMP_LE_OQ));
     const __m256 parabola = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(qx, qx), c2), c0);
-    const __m256 may = _mm256_and_ps(
-        valid, _mm256_or_ps(_mm256_cmp_ps(qz, hub_z, _CMP_GT_OQ),
-                            _mm256_andnot_ps(inside, _mm256_cmp_ps(qz, parabola, _CMP_GT_OQ))));
     __m256 on_grid =
         _mm256_and_ps(_mm256_cmp_ps(u, on_lo, _CMP_GE_OQ), _mm256_cmp_ps(v, on_lo, _CMP_GE_OQ));
     on_grid = _mm256_and_ps(on_grid, _mm256_cmp_ps(u, u_max, _CMP_LE_OQ));
     on_grid = _mm256_and_ps(on_grid, _mm256_cmp_ps(v, v_max, _CMP_LE_OQ));
+    const __m256 beside =
+        _mm256_and_ps(_mm256_cmp_ps(_mm256_and_ps(qy, abs_mask), half_width, _CMP_LE_OQ),
+                      _mm256_cmp_ps(qz, parabola, _CMP_GT_OQ));
+    const __m256 may =
+        _mm256_and_ps(valid, _mm256_or_ps(_mm256_cmp_ps(qz, hub_z, _CMP_GT_OQ),
+                                          _mm256_andnot_ps(inside, _mm256_or_ps(on_grid, beside))));
     const __m256 sel = _mm256_and_ps(_mm256_and_ps(in_box, on_grid), valid);
     const int may_mask = _mm256_movemask_ps(may);
     const int sel_mask = _mm256_movemask_ps(sel);
@@ -1272,6 +1282,7 @@ SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const 
   const __m512 u_max = _mm512_set1_ps(f.u_max), v_max = _mm512_set1_ps(f.v_max);
   const __m512 hub_z = _mm512_set1_ps(f.hub_z), c2 = _mm512_set1_ps(f.coll_c2);
   const __m512 c0 = _mm512_set1_ps(f.coll_c0), min_cos = _mm512_set1_ps(0.2f);
+  const __m512 half_width = _mm512_set1_ps(f.half_width);
   const __m512 zero = _mm512_setzero_ps();
   const __m512i izero = _mm512_setzero_si512(), ione = _mm512_set1_epi32(1);
   const __m512i pad_row = _mm512_set1_epi32(f.nx + 2);
@@ -1296,12 +1307,13 @@ SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const 
         _mm512_cmp_ps_mask(u, in_lo, _CMP_GE_OQ) & _mm512_cmp_ps_mask(v, in_lo, _CMP_GE_OQ) &
         _mm512_cmp_ps_mask(u, in_u, _CMP_LE_OQ) & _mm512_cmp_ps_mask(v, in_v, _CMP_LE_OQ);
     const __m512 parabola = _mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(qx, qx), c2), c0);
-    const __mmask16 may =
-        valid & (_mm512_cmp_ps_mask(qz, hub_z, _CMP_GT_OQ) |
-                 (static_cast<__mmask16>(~inside) & _mm512_cmp_ps_mask(qz, parabola, _CMP_GT_OQ)));
     const __mmask16 on_grid =
         _mm512_cmp_ps_mask(u, on_lo, _CMP_GE_OQ) & _mm512_cmp_ps_mask(v, on_lo, _CMP_GE_OQ) &
         _mm512_cmp_ps_mask(u, u_max, _CMP_LE_OQ) & _mm512_cmp_ps_mask(v, v_max, _CMP_LE_OQ);
+    const __mmask16 beside = _mm512_cmp_ps_mask(_mm512_abs_ps(qy), half_width, _CMP_LE_OQ) &
+                             _mm512_cmp_ps_mask(qz, parabola, _CMP_GT_OQ);
+    const __mmask16 may = valid & (_mm512_cmp_ps_mask(qz, hub_z, _CMP_GT_OQ) |
+                                   (static_cast<__mmask16>(~inside) & (on_grid | beside)));
     const __mmask16 sel = in_box & on_grid & valid;
     if ((may | sel) == 0) continue;  // the common case away from the contact
     for (unsigned m = may; m != 0; m &= m - 1) {
@@ -1693,6 +1705,7 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   scan.hub_z = hub_z;
   scan.coll_c2 = coll_c2;
   scan.coll_c0 = coll_c0;
+  scan.half_width = std::nextafter(static_cast<float>(0.5 * wheel_.width_mm), INFINITY);
   scan.removal = removal_read;
   if (VectorIsaInUse() == VectorIsa::kAvx512 && jmax >= 0) {
     // The padded copy, in the rows the removing cells' box reads (edge cells repeated).
