@@ -167,10 +167,12 @@ TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder
       const Eigen::Vector3f c(u(rng), u(rng), u(rng));
       const Eigen::Vector3f half(size(rng), size(rng), size(rng));
       std::vector<uint8_t> in(m->size(), 0);
+      std::vector<uint32_t> visited;  // in the ranges' order
       size_t visits = 0;
       index.ForEachCandidateRange(c - half, c + half, [&](size_t begin, size_t end) {
         for (size_t k = begin; k < end; ++k) {
           const uint32_t i = order.id[k];
+          visited.push_back(i);
           ASSERT_LT(i, m->size());
           // The cell-order copy is the model's own data.
           ASSERT_EQ(order.p_x[k], m->p_WB[i].x());
@@ -183,10 +185,11 @@ TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder
           ++visits;
         }
       });
-      // The same cells as Query, which probes every cell of the box.
+      // The same cells as Query, which probes every cell of the box, in its order (the step's
+      // local surfels come in this order, whatever the ranges' layout in memory).
       index.Query(c - half, c + half, queried);
       ASSERT_EQ(visits, queried.size());
-      for (uint32_t i : queried) ASSERT_TRUE(in[i]);
+      ASSERT_EQ(visited, queried);
       for (size_t i = 0; i < m->size(); ++i) {
         const Eigen::Vector3f p = s.DisplacedPoint(*m, i);
         const bool inside =

@@ -107,9 +107,18 @@ void SurfelIndex::Build(const SurfelState& state) {
     ++end_[slot];
     surfel_key_[i] = slot;  // the key is in the table now: keep where, for the placement
   }
-  uint32_t at = 0;
+  // The cells laid out in key order, (z, y, x) as Query visits them: neighbours along x are
+  // neighbours in memory, so a query's row of cells streams as one range (the hash table's
+  // order would scatter them over the arrays). Room for rebuilds, as for the hierarchy.
+  slot_order_.clear();
   for (size_t slot = 0; slot < keys_.size(); ++slot) {
-    if (keys_[slot] == kEmpty) continue;
+    if (keys_[slot] != kEmpty) slot_order_.push_back(static_cast<uint32_t>(slot));
+  }
+  if (slot_order_.capacity() < 2 * slot_order_.size()) slot_order_.reserve(2 * slot_order_.size());
+  std::sort(slot_order_.begin(), slot_order_.end(),
+            [this](uint32_t a, uint32_t b) { return keys_[a] < keys_[b]; });
+  uint32_t at = 0;
+  for (const uint32_t slot : slot_order_) {
     begin_[slot] = at;
     at += end_[slot];
     end_[slot] = begin_[slot];  // the fill cursor; ends at begin + count
@@ -257,7 +266,12 @@ std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Ve
         for (int64_t ix = x0; ix <= x1; ++ix, ++column) {
           if (iz < (*column)[0] || iz > (*column)[1]) continue;
           const int64_t slot = Find(Key(ix, iy, iz));
-          if (slot >= 0) cached_ranges_.emplace_back(begin_[slot], end_[slot]);
+          if (slot < 0) continue;
+          if (!cached_ranges_.empty() && cached_ranges_.back().second == begin_[slot]) {
+            cached_ranges_.back().second = end_[slot];  // the next cell in memory: one range
+          } else {
+            cached_ranges_.emplace_back(begin_[slot], end_[slot]);
+          }
         }
       }
     }

@@ -81,7 +81,9 @@ class SurfelIndex {
   float* cell_d() { return d_.data(); }
 
   // The same superset as Query without copying it: the cell-order positions [begin, end) of
-  // each occupied cell, in the order Query appends them (valid until the next call or rebuild).
+  // the occupied cells, in the order Query appends them (valid until the next call or rebuild).
+  // The cell order lays the cells out by (z, y, x), as Query takes them: a run of cells along x
+  // is one range.
   // Consecutive contact points mostly query the same cells: the occupied cells of the last cell
   // box are kept, which saves the hash probes (cache misses in a table of 2 slots per surfel).
   // Allocates only while that list grows to the largest box seen.
@@ -153,6 +155,7 @@ class SurfelIndex {
   // Open-addressing table from cell key to the range [begin, end) of `ids_`.
   std::vector<uint64_t> keys_;
   std::vector<uint32_t> begin_, end_;
+  std::vector<uint32_t> slot_order_;  // scratch for the build: the occupied slots by key
   std::vector<uint32_t> ids_;
   std::vector<uint64_t> surfel_key_;  // scratch for the build: each surfel's cell key, then slot
   std::vector<float> d_build_;        // each surfel's displacement when the index was built
