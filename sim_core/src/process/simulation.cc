@@ -1267,8 +1267,8 @@ SURFGRIND_AVX512 inline __attribute__((always_inline)) __mmask16 RemovalWindow(
   return lanes & static_cast<__mmask16>(~out);
 }
 
-// Sixteen at a time (AVX-512): the same operations in the same order, packed by compresses.
-// Reads up to 15 lanes past n.
+// Sixteen at a time (AVX-512): the same operations in the same order, packed by compresses
+// (stored whole: up to 16 lanes past the counts). Reads up to 15 lanes past n.
 SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const float* zs,
                                         const float* cs, size_t n, const RemovalScan& f,
                                         RemovalLists& out) {
@@ -1316,9 +1316,9 @@ SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const 
                                    (static_cast<__mmask16>(~inside) & (on_grid | beside)));
     const __mmask16 sel = in_box & on_grid & valid;
     if ((may | sel) == 0) continue;  // the common case away from the contact
-    for (unsigned m = may; m != 0; m &= m - 1) {
-      out.collide[out.n_collide++] = static_cast<uint32_t>(s) + __builtin_ctz(m);
-    }
+    const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(s)), lane);
+    _mm512_storeu_si512(out.collide + out.n_collide, _mm512_maskz_compress_epi32(may, pos));
+    out.n_collide += static_cast<size_t>(__builtin_popcount(may));
     if (sel == 0) continue;
     // floor: truncation, minus one where negative (u, v >= -0.5 on the grid).
     __m512i i0 = _mm512_cvttps_epi32(u), j0 = _mm512_cvttps_epi32(v);
@@ -1378,7 +1378,6 @@ SURFGRIND_AVX512 void ScanRemovalAvx512(const float* xs, const float* ys, const 
     if (low == 0) continue;
     // max(cos, 0.2) as std::max(0.2f, cos) has it: cos where cos > 0.2, else 0.2 (also NaN).
     const __m512 dd = _mm512_div_ps(dh, _mm512_max_ps(_mm512_loadu_ps(cs + s), min_cos));
-    const __m512i pos = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(s)), lane);
     _mm512_storeu_si512(out.lowered + out.n_lowered, _mm512_maskz_compress_epi32(low, pos));
     _mm512_storeu_si512(out.lowered_at + out.n_lowered,
                         _mm512_maskz_compress_epi32(low, _mm512_loadu_si512(f.local_pos + s)));
