@@ -608,6 +608,31 @@ TEST(Process, TheVectorVersionsGiveThePlatePassBitForBit) {
   }
 }
 
+// Runs grind(simulation, cap) on a fresh state of m under each vector cap (those this CPU has,
+// the others run the best it has) and expects every surfel's displacement to be the same bits
+// under each as under the first.
+template <class Grind>
+void ExpectTheSameDisplacementsUnderEveryCap(const WorkpieceModel& m, const WheelSpec& wheel,
+                                             const ProcessSpec& process, Grind grind) {
+  std::vector<float> first;
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
+    const VectorIsa before = LimitVectorIsa(cap);
+    SurfelState state = MakeSurfelState(m);
+    ProcessSimulation sim(m, state, wheel, process);
+    grind(sim, static_cast<int>(cap));
+    LimitVectorIsa(before);
+    if (first.empty()) {
+      first.assign(state.d_mm.begin(), state.d_mm.end());
+      continue;
+    }
+    size_t differ = 0;
+    for (size_t i = 0; i < first.size(); ++i) {
+      differ += std::bit_cast<uint32_t>(first[i]) != std::bit_cast<uint32_t>(state.d_mm[i]);
+    }
+    EXPECT_EQ(differ, 0u) << "cap " << static_cast<int>(cap);
+  }
+}
+
 TEST(Process, TheVectorVersionsReadTheRemovalGridsEdgesBitForBit) {
   // A grid shorter than the contact and a face without rounded edges, the wheel set 0.1 mm into
   // the stock: every cell removes, the edge cells too, so surfels within half a cell of the
@@ -626,11 +651,7 @@ TEST(Process, TheVectorVersionsReadTheRemovalGridsEdgesBitForBit) {
     path[k].infeed_mm = 0.1;
   }
   const auto points = Densify(path, {0.25, 0.5});
-  std::vector<float> first;
-  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
-    const VectorIsa before = LimitVectorIsa(cap);
-    SurfelState state = MakeSurfelState(*m);
-    ProcessSimulation sim(*m, state, wheel, process);
+  ExpectTheSameDisplacementsUnderEveryCap(*m, wheel, process, [&](ProcessSimulation& sim, int cap) {
     int edge_cells_removing = 0;
     for (size_t k = 0; k < points.size(); ++k) {
       sim.Step(points[k], static_cast<int>(k), {.trace = k == points.size() / 2});
@@ -643,18 +664,8 @@ TEST(Process, TheVectorVersionsReadTheRemovalGridsEdgesBitForBit) {
         }
       }
     }
-    LimitVectorIsa(before);
-    EXPECT_EQ(edge_cells_removing, 2 * (64 + 64) - 4) << "cap " << static_cast<int>(cap);
-    if (first.empty()) {
-      first.assign(state.d_mm.begin(), state.d_mm.end());
-      continue;
-    }
-    size_t differ = 0;
-    for (size_t i = 0; i < first.size(); ++i) {
-      differ += std::bit_cast<uint32_t>(first[i]) != std::bit_cast<uint32_t>(state.d_mm[i]);
-    }
-    EXPECT_EQ(differ, 0u) << "cap " << static_cast<int>(cap);
-  }
+    EXPECT_EQ(edge_cells_removing, 2 * (64 + 64) - 4) << "cap " << cap;
+  });
 }
 
 TEST(Process, TheVectorVersionsLowerTheSameBitsUnderATurnedWheel) {
@@ -676,24 +687,13 @@ TEST(Process, TheVectorVersionsLowerTheSameBitsUnderATurnedWheel) {
     path[k].force_n = 20;
   }
   const auto points = Densify(path, {0.25, 0.5});
-  std::vector<float> first;
-  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
-    const VectorIsa before = LimitVectorIsa(cap);
-    SurfelState state = MakeSurfelState(*m);
-    ProcessSimulation sim(*m, state, wheel, ProcessSpec{});
-    for (size_t k = 0; k < points.size(); ++k) sim.Step(points[k], static_cast<int>(k));
-    LimitVectorIsa(before);
-    EXPECT_GT(sim.removed_volume_mm3(), 1.0) << "cap " << static_cast<int>(cap);
-    if (first.empty()) {
-      first.assign(state.d_mm.begin(), state.d_mm.end());
-      continue;
-    }
-    size_t differ = 0;
-    for (size_t i = 0; i < first.size(); ++i) {
-      differ += std::bit_cast<uint32_t>(first[i]) != std::bit_cast<uint32_t>(state.d_mm[i]);
-    }
-    EXPECT_EQ(differ, 0u) << "cap " << static_cast<int>(cap);
-  }
+  ExpectTheSameDisplacementsUnderEveryCap(
+      *m, wheel, ProcessSpec{}, [&](ProcessSimulation& sim, int cap) {
+        for (size_t k = 0; k < points.size(); ++k) {
+          sim.Step(points[k], static_cast<int>(k));
+        }
+        EXPECT_GT(sim.removed_volume_mm3(), 1.0) << "cap " << cap;
+      });
 }
 
 TEST(Process, TheIndexKeepsTheDisplacementsInCellOrderAsTheStepsLowerThem) {
