@@ -8,6 +8,7 @@ target_link_libraries(contact_bench PRIVATE surfgrind::sim_core benchmark::bench
 
 add_executable(process_bench process_bench.cc)
 target_link_libraries(process_bench PRIVATE surfgrind::sim_core benchmark::benchmark surfgrind_warnings)
+target_include_directories(process_bench PRIVATE ${PROJECT_SOURCE_DIR}/tests)
 
 add_executable(service_bench service_bench.cc)
 target_link_libraries(service_bench PRIVATE surfgrind::daemon benchmark::benchmark surfgrind_warnings)

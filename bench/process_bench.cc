@@ -1,12 +1,15 @@
 // The contact step on plate workpieces of 0.1 M, 1 M and 4 M surfels, with WINKLER and
-// ELASTIC_LAYER wheels at a 64 x 64 contact grid, and a 10,000-point program.
+// ELASTIC_LAYER wheels at a 64 x 64 contact grid, on a curved part of 1 M surfels (half a
+// cylinder, the wheel turning with its normal), and a 10,000-point program.
 //   ./build/release/bench/process_bench --benchmark_counters_tabular=true
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
 #include <cmath>
+#include <numbers>
 #include <vector>
 
+#include "sim_core/test_shapes.h"
 #include "surfgrind/sim/geometry/nurbs.h"
 #include "surfgrind/sim/process/simulation.h"
 
@@ -67,11 +70,11 @@ std::vector<ContactPoint> Program(double side, size_t count) {
   return points;
 }
 
-// Steps the 4,000-point program over the plate, round and round, one step per iteration.
-void StepTheProgram(benchmark::State& state, const Plate& plate, ContactModel model) {
-  SurfelState s = MakeSurfelState(*plate.model);
-  ProcessSimulation sim(*plate.model, s, Wheel(model), ProcessSpec{});
-  const auto points = Program(plate.width_mm, 4000);
+// Steps `points` over the workpiece, round and round, one step per iteration.
+void StepThePoints(benchmark::State& state, const WorkpieceModel& model,
+                   const std::vector<ContactPoint>& points, ContactModel contact) {
+  SurfelState s = MakeSurfelState(model);
+  ProcessSimulation sim(model, s, Wheel(contact), ProcessSpec{});
   size_t k = 0;
   for (auto _ : state) {
     benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
@@ -80,8 +83,13 @@ void StepTheProgram(benchmark::State& state, const Plate& plate, ContactModel mo
     if (k % points.size() == 0) sim.FlushNormals();
   }
   state.SetItemsProcessed(static_cast<int64_t>(k));
-  state.counters["surfels"] = static_cast<double>(plate.model->size());
+  state.counters["surfels"] = static_cast<double>(model.size());
   state.counters["rebuilds"] = sim.index().rebuilds();
+}
+
+// The 4,000-point program over the plate.
+void StepTheProgram(benchmark::State& state, const Plate& plate, ContactModel model) {
+  StepThePoints(state, *plate.model, Program(plate.width_mm, 4000), model);
 }
 
 void BM_ContactStep(benchmark::State& state) {
@@ -121,6 +129,42 @@ BENCHMARK(BM_Program10k)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime()
     ->Iterations(1);
+
+// A curved part: half a cylinder of radius 80 mm and 250 mm long at 0.25 mm spacing (1.0 M
+// surfels, uniform 0.2 mm allowance), ground by passes around it from -60 to +60 degrees at
+// 20 N, the wheel's axis along the cylinder's, the contact frame turning with the normal at
+// every point (z out of the surface, x along the pass), 2 mm apart along the axis, as the plate's.
+void BM_ContactStepCylinder(benchmark::State& state) {
+  static const std::shared_ptr<const WorkpieceModel> model = [] {
+    const NurbsPatch patch(testing::HalfCylinder(80.0, 250.0), "half-cylinder");
+    const SurfacePatch* p = &patch;
+    StockSpec stock;
+    stock.uniform_allowance_mm = 0.2;
+    return BuildWorkpieceModel(std::span(&p, 1), {0.25, 0.125}, stock);
+  }();
+  // Programmed a degree apart along the arc (the chords stray 3 um inside the stock).
+  std::vector<PathPoint> path;
+  for (int k = 0; k < 8; ++k) {
+    for (int step = 0; step <= 120; ++step) {
+      const double deg = k % 2 ? 60.0 - step : -60.0 + step;
+      const double phi = deg * std::numbers::pi / 180;
+      const Eigen::Vector3d n(std::cos(phi), std::sin(phi), 0);
+      Eigen::Matrix3d R_WC;
+      R_WC.col(0) = Eigen::Vector3d::UnitZ().cross(n);  // x = y x z, along the pass
+      R_WC.col(1) = Eigen::Vector3d::UnitZ();
+      R_WC.col(2) = n;
+      PathPoint a;
+      a.p_WC = 80.2 * n + Eigen::Vector3d(0, 0, 118 + 2.0 * k);
+      a.q_WC = Eigen::Quaterniond(R_WC);
+      a.force_n = 20;
+      path.push_back(a);
+    }
+  }
+  auto points = Densify(path, {0.25, 0.5});
+  points.resize(std::min<size_t>(points.size(), 4000));
+  StepThePoints(state, *model, points, ContactModel::kWinkler);
+}
+BENCHMARK(BM_ContactStepCylinder)->Unit(benchmark::kMicrosecond)->UseRealTime();
 
 // One step with the vector kernels capped at isa (0 baseline SSE2, 1 AVX2, 2 AVX-512; a cap the
 // CPU lacks runs the best it has, as the label says): the same plate and program as above.
