@@ -1686,7 +1686,6 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   // Material deeper in the wheel than the rubber is only possible above this (with a margin).
   const float hub_z = static_cast<float>(wheel_.rubber_thickness_mm - cr.approach_mm -
                                          1e-4 * (1 + std::abs(wheel_.rubber_thickness_mm)));
-  double removed = 0;
   const double inv_dx = 1.0 / grid_.dx_mm, inv_dy = 1.0 / grid_.dy_mm;
   RemovalScan scan;
   scan.box_x_lo = box_x_lo;
@@ -1794,9 +1793,8 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   LowerSurfels(lower);
   dirty_count_ = lower.dirty_count;
   const double* volume = lower.volume;
-  const double moved = lower.moved;
-  removed = (volume[0] + volume[1]) + (volume[2] + volume[3]);
-  index_.NoteLargestMove(moved);
+  const double removed = (volume[0] + volume[1]) + (volume[2] + volume[3]);
+  index_.NoteLargestMove(lower.moved);
   CheckWheelBody(R_CW, p_WC, search, cr.approach_mm, out);
   out.removed_mm3 = removed;
   removed_mm3_ += removed;
