@@ -1,3 +1,4 @@
+#include <chrono>
 // The contact step on plate workpieces of 0.1 M, 1 M and 4 M surfels, with WINKLER and
 // ELASTIC_LAYER wheels at a 64 x 64 contact grid, on a curved part of 1 M surfels (half a
 // cylinder, the wheel turning with its normal), and a 10,000-point program.
@@ -76,12 +77,18 @@ void StepThePoints(benchmark::State& state, const WorkpieceModel& model,
   SurfelState s = MakeSurfelState(model);
   ProcessSimulation sim(model, s, Wheel(contact), ProcessSpec{});
   size_t k = 0;
+  double flush_s = 0;
   for (auto _ : state) {
     benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
     ++k;
     // The displaced normals as a job brings them up to date: once at the end of its program.
-    if (k % points.size() == 0) sim.FlushNormals();
+    if (k % points.size() == 0) {
+      auto t0 = std::chrono::steady_clock::now();
+      sim.FlushNormals();
+      flush_s += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    }
   }
+  state.counters["flush_us_per_step"] = 1e6 * flush_s / static_cast<double>(k);
   state.SetItemsProcessed(static_cast<int64_t>(k));
   state.counters["surfels"] = static_cast<double>(model.size());
   state.counters["rebuilds"] = sim.index().rebuilds();

@@ -1094,8 +1094,8 @@ TEST(Process, FindsTheWheelInsideThePartWhereverItIs) {
   // direction (its disc slicing the plate). None of that material is under the wheel's face,
   // so the step finds nothing to press on, yet the wheel is in the part: collisions, as many as
   // a brute-force count of the surfels in the hub. Under each vector cap (the wheel body's
-  // preselection has a vector and a scalar version).
-  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kBaseline}) {
+  // preselection has an AVX-512 and a scalar version, its node test an AVX2 and a baseline one).
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
     SCOPED_TRACE(static_cast<int>(cap));
     const VectorIsa before = LimitVectorIsa(cap);
     FindTheWheelInsideThePart();

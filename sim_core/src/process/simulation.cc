@@ -951,6 +951,67 @@ SURFGRIND_AVX512 size_t WheelBodyAvx512(const SurfelIndex::CellOrder c, size_t b
 }
 #pragma GCC diagnostic pop
 
+// The wheel-body check's node test, for the eight boxes (in W) of a node's children at once: may
+// a box hold material inside the undeformed wheel, outside the search box? Only if its bounds
+// in C (conservative: the rotated box's bounding box), cut to the wheel's width, reach out of
+// the search box (whose y range holds the wheel's width: hy >= W / 2) and into the cylinder's
+// disc: the slabs beyond the search box's x and z faces. Returns the lanes' bit mask.
+struct WheelBodyNodeTest {
+  float r[9], p[3];          // R_CW (row-major) and p_WC
+  float half_w, axis_z, r2;  // the wheel's half width, its axis's z in C, R^2
+  float hx, hz, hz_up;       // the search box
+};
+using Lanes8f = float __attribute__((vector_size(32)));
+using Lanes8i = int32_t __attribute__((vector_size(32)));
+__attribute__((always_inline)) inline uint32_t WheelBodyNodeMask(const SurfelIndex::LaneBoxes& b,
+                                                                 const WheelBodyNodeTest& t) {
+  static_assert(SurfelIndex::kLanes == 8);
+  Lanes8f c[3], h[3];
+  for (int a = 0; a < 3; ++a) {
+    Lanes8f lo, hi;
+    std::memcpy(&lo, b.lo[a], sizeof lo);
+    std::memcpy(&hi, b.hi[a], sizeof hi);
+    c[a] = 0.5f * (lo + hi) - t.p[a];
+    h[a] = 0.5f * (hi - lo);
+  }
+  Lanes8f lo[3], hi[3];
+  for (int i = 0; i < 3; ++i) {
+    const float* r = t.r + 3 * i;
+    const Lanes8f m = r[0] * c[0] + r[1] * c[1] + r[2] * c[2];
+    const Lanes8f e = std::abs(r[0]) * h[0] + std::abs(r[1]) * h[1] + std::abs(r[2]) * h[2];
+    lo[i] = m - e;
+    hi[i] = m + e;
+  }
+  // The slabs' rectangles [x0, x1] x [z0, z1] (in the plane y = const); one meets the wheel's
+  // disc if its point nearest the axis is inside. (No helper returns a vector: GCC's -Wpsabi
+  // would warn of the baseline version's ABI.)
+  const Lanes8f zero = {}, axis_z = zero + t.axis_z, hx = zero + t.hx;
+  const Lanes8f beyond_x = lo[0] > hx ? lo[0] : hx, before_x = hi[0] < -hx ? hi[0] : -hx;
+  const Lanes8f above_z = lo[2] > t.hz_up ? lo[2] : zero + t.hz_up;
+  const Lanes8f below_z = hi[2] < -t.hz ? hi[2] : zero - t.hz;
+  const Lanes8f x0[4] = {beyond_x, lo[0], lo[0], lo[0]}, x1[4] = {hi[0], before_x, hi[0], hi[0]};
+  const Lanes8f z0[4] = {lo[2], lo[2], above_z, lo[2]}, z1[4] = {hi[2], hi[2], hi[2], below_z};
+  Lanes8i meets = {};
+  for (int k = 0; k < 4; ++k) {
+    const Lanes8f near_x = x1[k] < zero ? x1[k] : zero;
+    const Lanes8f cx = x0[k] > near_x ? x0[k] : near_x;
+    const Lanes8f near_z = z1[k] < axis_z ? z1[k] : axis_z;
+    const Lanes8f dz = (z0[k] > near_z ? z0[k] : near_z) - axis_z;
+    meets |= (x0[k] <= x1[k]) & (z0[k] <= z1[k]) & (cx * cx + dz * dz < t.r2);
+  }
+  const Lanes8i keep = (hi[1] >= -t.half_w) & (lo[1] <= t.half_w) & meets;
+  uint32_t mask = 0;
+  for (int j = 0; j < 8; ++j) mask |= static_cast<uint32_t>(keep[j] & 1) << j;
+  return mask;
+}
+__attribute__((target("avx2"))) uint32_t WheelBodyNodeMaskAvx2(const SurfelIndex::LaneBoxes& b,
+                                                               const WheelBodyNodeTest& t) {
+  return WheelBodyNodeMask(b, t);
+}
+uint32_t WheelBodyNodeMaskBaseline(const SurfelIndex::LaneBoxes& b, const WheelBodyNodeTest& t) {
+  return WheelBodyNodeMask(b, t);
+}
+
 // --- Removal ----------------------------------------------------------------------------
 
 // removal[c] = k p[c] where p[c] > 0, else 0 (the product in double, as the general power law
@@ -1820,32 +1881,22 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
                                        const SearchBox& box, double approach_mm,
                                        ContactPointResult& out) const {
   if (!std::isfinite(approach_mm)) return;
-  const float r = static_cast<float>(wheel_.radius_mm);
-  const float half_w = static_cast<float>(0.5 * wheel_.width_mm);
   // The undeformed wheel at this approach: the cylinder about the axis (0, y, R - approach),
-  // radius R, |y| <= W / 2. A box (in W) can hold material in it, outside the search box, only
-  // if its bounds in C (conservative: the rotated box's bounding box), cut to the wheel's width,
-  // reach out of the search box and into the cylinder's disc.
-  const float axis_z = static_cast<float>(wheel_.radius_mm - approach_mm);
-  const Eigen::Matrix3f abs_R = R_CW.cwiseAbs();
-  auto may_hold = [&](const SurfelIndex::Box& b) {
-    const Eigen::Vector3f m = R_CW * (0.5f * (b.lo + b.hi) - p_WC);
-    const Eigen::Vector3f e = abs_R * (0.5f * (b.hi - b.lo));
-    const Eigen::Vector3f lo = m - e, hi = m + e;
-    if (hi.y() < -half_w || lo.y() > half_w) return false;
-    // The rectangle [x0, x1] x [z0, z1] (in the plane y = const) meets the wheel's disc.
-    auto meets_disc = [&](float x0, float x1, float z0, float z1) {
-      if (x0 > x1 || z0 > z1) return false;
-      const float cx = std::clamp(0.0f, x0, x1);
-      const float cz = std::clamp(axis_z, z0, z1);
-      return cx * cx + (cz - axis_z) * (cz - axis_z) < r * r;
-    };
-    // The box less the search box (whose y range holds the wheel's width: hy >= W / 2): the
-    // slabs beyond its x and z faces.
-    return meets_disc(std::max(lo.x(), box.hx), hi.x(), lo.z(), hi.z()) ||
-           meets_disc(lo.x(), std::min(hi.x(), -box.hx), lo.z(), hi.z()) ||
-           meets_disc(lo.x(), hi.x(), std::max(lo.z(), box.hz_up), hi.z()) ||
-           meets_disc(lo.x(), hi.x(), lo.z(), std::min(hi.z(), -box.hz));
+  // radius R, |y| <= W / 2 (see WheelBodyNodeMask).
+  WheelBodyNodeTest node_test;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) node_test.r[3 * i + j] = R_CW(i, j);
+    node_test.p[i] = p_WC[i];
+  }
+  node_test.half_w = static_cast<float>(0.5 * wheel_.width_mm);
+  node_test.axis_z = static_cast<float>(wheel_.radius_mm - approach_mm);
+  node_test.r2 = static_cast<float>(wheel_.radius_mm * wheel_.radius_mm);
+  node_test.hx = box.hx;
+  node_test.hz = box.hz;
+  node_test.hz_up = box.hz_up;
+  const bool lanes = VectorIsaInUse() != VectorIsa::kBaseline;
+  auto may_hold = [&](const SurfelIndex::LaneBoxes& b) {
+    return lanes ? WheelBodyNodeMaskAvx2(b, node_test) : WheelBodyNodeMaskBaseline(b, node_test);
   };
   const SurfelIndex::CellOrder c = index_.cell_order();
   // Only material deeper in the cylinder than the counts' least depth matters; the cylinder's
@@ -1867,7 +1918,7 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
   w.floor = static_cast<float>(0.9 * least_depth - 1e-4);
   const bool avx512 = VectorIsaInUse() == VectorIsa::kAvx512;
   uint32_t picked[64];
-  index_.ForEachCellWhere(may_hold, [&](size_t begin, size_t end) {
+  index_.ForEachCellWhereInLanes(may_hold, [&](size_t begin, size_t end) {
     for (size_t at = begin; at < end; at += 48) {
       const size_t stop = std::min(end, at + 48);  // 48 + 16 lanes of overhang fit `picked`
       const size_t m = avx512 ? WheelBodyAvx512(c, at, stop, w, picked, 0)

@@ -163,7 +163,63 @@ void SurfelIndex::BuildHierarchy(const SurfelState& state) {
     hier_cells_.reserve(2 * hier_cells_.size() + 32);
   }
   nodes_.clear();
-  if (!hier_cells_.empty()) BuildNode(0, static_cast<uint32_t>(hier_cells_.size()));
+  wide_.clear();
+  if (hier_cells_.empty()) return;
+  BuildNode(0, static_cast<uint32_t>(hier_cells_.size()));
+  if (wide_.capacity() == 0) wide_.reserve(nodes_.capacity() / 4 + 16);  // (as above)
+  BuildWide(0);
+}
+
+// Collapses the binary subtree at `node` into one wide node: its children are the subtree's
+// nodes about three levels down (a leaf stays where it comes first), each a leaf or the wide
+// node over its own subtree, built after.
+uint32_t SurfelIndex::BuildWide(uint32_t node) {
+  uint32_t kids[kLanes];
+  int count = 1;
+  kids[0] = node;
+  // Split the inner kid with the most area (it is the likeliest to be entered) until the lanes
+  // are full or every kid is a leaf; a lone leaf at the root stays a child of the root.
+  while (count < kLanes) {
+    int widest = -1;
+    float most = -1;
+    for (int j = 0; j < count; ++j) {
+      const Node& k = nodes_[kids[j]];
+      if (k.leaf) continue;
+      const Eigen::Vector3f e = k.box.hi - k.box.lo;
+      const float area = e.x() * e.y() + e.y() * e.z() + e.z() * e.x();
+      if (area > most) {
+        most = area;
+        widest = j;
+      }
+    }
+    if (widest < 0) break;
+    const Node& split = nodes_[kids[widest]];
+    kids[count++] = split.last;
+    kids[widest] = split.first;
+  }
+  const uint32_t at = static_cast<uint32_t>(wide_.size());
+  wide_.emplace_back();
+  for (int j = 0; j < kLanes; ++j) {
+    const bool used = j < count;
+    const Node& k = nodes_[kids[used ? j : 0]];
+    WideNode& w = wide_[at];
+    for (int a = 0; a < 3; ++a) {  // unused lanes hold zeros: finite, and masked off
+      w.lo[a][j] = used ? k.box.lo[a] : 0.0f;
+      w.hi[a][j] = used ? k.box.hi[a] : 0.0f;
+      w.down[a][j] = used ? k.down[a] : 0.0f;
+      w.up[a][j] = used ? k.up[a] : 0.0f;
+    }
+    w.first[j] = used && k.leaf ? k.first : 0;
+    w.last[j] = used && k.leaf ? k.last : 0;
+    w.used |= static_cast<uint32_t>(used) << j;
+    w.leaf |= static_cast<uint32_t>(used && k.leaf) << j;
+  }
+  for (int j = 0; j < count; ++j) {
+    if (nodes_[kids[j]].leaf) continue;
+    const uint32_t child = BuildWide(kids[j]);  // (wide_ grows: index it afresh)
+    wide_[at].first[j] = child;
+  }
+  return at;
 }
 
 // Median splits along the longest axis of the cells' centres: a balanced tree (depth about

@@ -17,7 +17,7 @@
 // And a bounding-volume hierarchy over the occupied cells (the box of each cell's displaced
 // points as built, grown by the largest move since), for questions about a large region that
 // few cells reach into: which surfels are inside the wheel's body anywhere, not only under its
-// face.
+// face. Its nodes have eight children each, whose boxes a query tests in vector lanes.
 #pragma once
 
 #include <Eigen/Core>
@@ -106,6 +106,15 @@ class SurfelIndex {
   // cell's box.
   template <class Keep, class F>
   void ForEachCellWhere(Keep&& keep, F&& f) const;
+  // The same, asking keep of eight boxes at once (the children of one node, in lanes):
+  // keep(boxes) returns a bit mask, bit j set if boxes.lo[.][j], boxes.hi[.][j] passes. Bits of
+  // lanes that hold no child are ignored. The boxes are grown as above.
+  static constexpr int kLanes = 8;
+  struct LaneBoxes {
+    float lo[3][kLanes], hi[3][kLanes];  // [axis][lane], W, mm
+  };
+  template <class Keep8, class F>
+  void ForEachCellWhereInLanes(Keep8&& keep, F&& f) const;
 
   double cell_mm() const { return cell_mm_; }
   // The largest move of any surfel since the last build, mm.
@@ -121,6 +130,7 @@ class SurfelIndex {
   // deep, costs no more than the part; NaN bounds give the whole part).
   std::array<int64_t, 6> CellBox(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi) const;
   uint32_t BuildNode(uint32_t begin, uint32_t end);  // over hier_cells_[begin, end)
+  uint32_t BuildWide(uint32_t node);                 // the wide node over binary `node`
   static uint64_t Mix(uint64_t k) {                  // splitmix64 finaliser
     k ^= k >> 30;
     k *= 0xbf58476d1ce4e5b9ULL;
@@ -184,7 +194,17 @@ class SurfelIndex {
     uint32_t first = 0, last = 0;
     bool leaf = false;
   };
-  std::vector<Node> nodes_;
+  std::vector<Node> nodes_;  // scratch for the build: the binary tree, then collapsed
+  // The hierarchy as traversed: the binary tree collapsed to up to kLanes children a node
+  // (three levels, fewer where a leaf comes first), structure-of-arrays, so that one pass of
+  // vector lanes tests a node's children. wide_[0] is the root. A child is a leaf (one occupied
+  // cell, its cell-order range [first, last)) or a node (first: its index in wide_).
+  struct WideNode {
+    float lo[3][kLanes], hi[3][kLanes], down[3][kLanes], up[3][kLanes];
+    uint32_t first[kLanes], last[kLanes];
+    uint32_t used = 0, leaf = 0;  // bit masks over the lanes
+  };
+  std::vector<WideNode> wide_;
   // Scratch for the build: the occupied cells' boxes and id ranges, reordered by the splits.
   struct HierCell {
     Box box;
@@ -196,22 +216,44 @@ class SurfelIndex {
 
 template <class Keep, class F>
 void SurfelIndex::ForEachCellWhere(Keep&& keep, F&& f) const {
-  if (nodes_.empty()) return;
+  ForEachCellWhereInLanes(
+      [&keep](const LaneBoxes& b) {
+        uint32_t mask = 0;
+        for (int j = 0; j < kLanes; ++j) {
+          const Box box{{b.lo[0][j], b.lo[1][j], b.lo[2][j]}, {b.hi[0][j], b.hi[1][j], b.hi[2][j]}};
+          mask |= static_cast<uint32_t>(keep(box)) << j;
+        }
+        return mask;
+      },
+      std::forward<F>(f));
+}
+
+template <class Keep8, class F>
+void SurfelIndex::ForEachCellWhereInLanes(Keep8&& keep, F&& f) const {
+  if (wide_.empty()) return;
   const float moved = static_cast<float>(moved_mm_);
   constexpr float kRounding = 1e-4f;  // mm, float rounding of the boxes and the points
-  uint32_t stack[64];
+  // Each level pushes at most kLanes - 1 more than it pops; the binary tree's median splits keep
+  // its depth near log2 of the cell count (under 33), and a wide level spans at least one.
+  uint32_t stack[kLanes * 40];
   int top = 0;
   stack[top++] = 0;
+  LaneBoxes grown;
   while (top > 0) {
-    const Node& node = nodes_[stack[--top]];
-    const Box grown{(node.box.lo - moved * node.down).array() - kRounding,
-                    (node.box.hi + moved * node.up).array() + kRounding};
-    if (!keep(grown)) continue;
-    if (node.leaf) {
-      f(size_t{node.first}, size_t{node.last});
-    } else {
-      stack[top++] = node.last;
-      stack[top++] = node.first;
+    const WideNode& node = wide_[stack[--top]];
+    for (int a = 0; a < 3; ++a) {
+      for (int j = 0; j < kLanes; ++j) {
+        grown.lo[a][j] = node.lo[a][j] - moved * node.down[a][j] - kRounding;
+        grown.hi[a][j] = node.hi[a][j] + moved * node.up[a][j] + kRounding;
+      }
+    }
+    const uint32_t pass = static_cast<uint32_t>(keep(grown)) & node.used;
+    for (uint32_t m = pass & node.leaf; m != 0; m &= m - 1) {
+      const int j = __builtin_ctz(m);
+      f(size_t{node.first[j]}, size_t{node.last[j]});
+    }
+    for (uint32_t m = pass & ~node.leaf; m != 0; m &= m - 1) {
+      stack[top++] = node.first[__builtin_ctz(m)];
     }
   }
 }
