@@ -211,6 +211,66 @@ TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder
   EXPECT_GE(index.rebuilds(), 1);
 }
 
+TEST(SurfelIndex, CandidateRangesOfATurnedBoxCoverABruteForceScanAndDropOnlyCellsOutsideIt) {
+  // A sphere, ground on its cap between rounds (displaced points move along -n), queried with
+  // turned boxes as the contact step makes them: the bounds in W of a box turned any way.
+  // Every surfel inside the turned box must be a candidate; the candidates are those of the
+  // bounds, in their order, less whole cells; and fewer, for a box turned well off the axes.
+  const auto m = Build(testing::Sphere(20), 0.5, 0.3);
+  SurfelState s = MakeSurfelState(*m);
+  SurfelIndex index(*m, s, 2.0);
+  std::mt19937 rng(13);
+  std::uniform_real_distribution<float> u(-22, 22), size(0.5f, 10), angle(-3.2f, 3.2f);
+  size_t inside_total = 0, fewer = 0;
+  for (int round = 0; round < 3; ++round) {
+    const SurfelIndex::CellOrder order = index.cell_order();
+    for (int q = 0; q < 200; ++q) {
+      SurfelIndex::OrientedBox box;
+      const Eigen::Vector3f axis = Eigen::Vector3f(u(rng), u(rng), u(rng)).normalized();
+      box.R = Eigen::AngleAxisf(angle(rng), axis).toRotationMatrix().transpose();  // rows: axes
+      box.centre = Eigen::Vector3f(u(rng), u(rng), u(rng));
+      box.half = Eigen::Vector3f(size(rng), size(rng), size(rng));
+      const Eigen::Vector3f reach = box.R.transpose().cwiseAbs() * box.half;
+      const Eigen::Vector3f lo = box.centre - reach, hi = box.centre + reach;
+      std::vector<uint32_t> all, kept;
+      index.ForEachCandidateRange(lo, hi, [&](size_t begin, size_t end) {
+        for (size_t k = begin; k < end; ++k) all.push_back(order.id[k]);
+      });
+      std::vector<uint8_t> in(m->size(), 0);
+      for (const auto& [begin, end] : index.CandidateRanges(lo, hi, box)) {
+        for (size_t k = begin; k < end; ++k) {
+          kept.push_back(order.id[k]);
+          in[order.id[k]] = 1;
+        }
+      }
+      // A subsequence of the bounds' candidates.
+      size_t at = 0;
+      for (const uint32_t i : kept) {
+        while (at < all.size() && all[at] != i) ++at;
+        ASSERT_LT(at, all.size()) << "surfel " << i << " is no candidate of the bounds";
+        ++at;
+      }
+      fewer += kept.size() < all.size();
+      for (size_t i = 0; i < m->size(); ++i) {
+        const Eigen::Vector3f p = box.R * (s.DisplacedPoint(*m, i) - box.centre);
+        if ((p.cwiseAbs().array() <= box.half.array()).all()) {
+          ASSERT_TRUE(in[i]) << "round " << round << " query " << q << " surfel " << i;
+          ++inside_total;
+        }
+      }
+    }
+    for (int step = 0; step < 10; ++step) {
+      for (size_t i = 0; i < m->size(); ++i) {
+        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.03f * (round + 1);
+      }
+      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
+      index.Refresh(s);
+    }
+  }
+  EXPECT_GT(inside_total, 10000u);
+  EXPECT_GT(fewer, 300u);  // of 600 boxes turned at random
+}
+
 TEST(SurfelIndex, CandidateRangesFollowPointsGroundAlongNormalsOfAnyTilt) {
   // The index grows a query along each axis by the move times the largest normal component
   // there: none across a flat plate, a little for one tilted by 0.1 mrad (float rounding then

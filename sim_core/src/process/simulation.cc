@@ -1674,8 +1674,9 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
   lp.hz = hz;
   lp.hz_up = hz_up;
   const SurfelIndex::CellOrder cells_in_order = index_.cell_order();
+  SurfelIndex::OrientedBox turned{R_CW, centre_W, {hx, hy, 0.5f * (hz_up + hz)}};
   const std::span<const SurfelIndex::Range> ranges =
-      index_.CandidateRanges(centre_W - half_W, centre_W + half_W);
+      index_.CandidateRanges(centre_W - half_W, centre_W + half_W, turned);
   size_t candidates = 0;
   for (const auto& [begin, end] : ranges) candidates += end - begin;
   // The vector paths write up to 16 lanes past the count (and the scan reads that far).

@@ -296,6 +296,10 @@ std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Ve
   const auto [x0, y0, z0, x1, y1, z1] = box;
   if (box != cached_box_) {
     cached_ranges_.clear();
+    cached_cells_.clear();
+    cached_cx_.clear();
+    cached_cy_.clear();
+    cached_cz_.clear();
     // Each column's occupied layers first, then the cells in Query's order (z, y, x).
     box_columns_.clear();
     for (int64_t iy = y0; iy <= y1; ++iy) {
@@ -323,6 +327,10 @@ std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Ve
           if (iz < (*column)[0] || iz > (*column)[1]) continue;
           const int64_t slot = Find(Key(ix, iy, iz));
           if (slot < 0) continue;
+          cached_cells_.emplace_back(begin_[slot], end_[slot]);
+          cached_cx_.push_back(static_cast<float>(origin_.x() + (ix + 0.5) * cell_mm_));
+          cached_cy_.push_back(static_cast<float>(origin_.y() + (iy + 0.5) * cell_mm_));
+          cached_cz_.push_back(static_cast<float>(origin_.z() + (iz + 0.5) * cell_mm_));
           if (!cached_ranges_.empty() && cached_ranges_.back().second == begin_[slot]) {
             cached_ranges_.back().second = end_[slot];  // the next cell in memory: one range
           } else {
@@ -334,6 +342,51 @@ std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Ve
     cached_box_ = box;
   }
   return cached_ranges_;
+}
+
+std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Vector3f& lo,
+                                                                 const Eigen::Vector3f& hi,
+                                                                 const OrientedBox& box) {
+  CandidateRanges(lo, hi);
+  // A cell's cube, grown as CellBox grows a query (points moved since the build may have left
+  // their cells by that much), against each face pair of the box: separated along axis k if
+  // the centres' distance along it exceeds the box's half extent plus the cube's radius there.
+  // In float, with the rounding of a coordinate as margin.
+  const Eigen::Vector3d pad =
+      moved_mm_ > 0 ? Eigen::Vector3d(moved_mm_ * normal_reach_.array() + rounding_mm_)
+                    : Eigen::Vector3d::Zero();
+  const Eigen::Vector3f h = (0.5 * Eigen::Vector3d::Constant(cell_mm_) + pad).cast<float>();
+  const float margin = static_cast<float>(rounding_mm_);
+  float r[3][3], limit[3], at[3];
+  for (int k = 0; k < 3; ++k) {
+    for (int j = 0; j < 3; ++j) r[k][j] = box.R(k, j);
+    limit[k] = box.half[k] + std::abs(r[k][0]) * h.x() + std::abs(r[k][1]) * h.y() +
+               std::abs(r[k][2]) * h.z() + margin;
+    at[k] = r[k][0] * box.centre.x() + r[k][1] * box.centre.y() + r[k][2] * box.centre.z();
+  }
+  const size_t n = cached_cells_.size();
+  if (cell_keep_.size() < n) cell_keep_.resize(n);
+  const float *cx = cached_cx_.data(), *cy = cached_cy_.data(), *cz = cached_cz_.data();
+  uint8_t* keep = cell_keep_.data();
+  for (size_t c = 0; c < n; ++c) {  // (lanes: GCC vectorises this)
+    bool in = true;
+    for (int k = 0; k < 3; ++k) {
+      const float along = r[k][0] * cx[c] + r[k][1] * cy[c] + r[k][2] * cz[c] - at[k];
+      in &= std::abs(along) <= limit[k];
+    }
+    keep[c] = in;
+  }
+  turned_ranges_.clear();
+  for (size_t c = 0; c < n; ++c) {
+    if (!keep[c]) continue;
+    const auto [begin, end] = cached_cells_[c];
+    if (!turned_ranges_.empty() && turned_ranges_.back().second == begin) {
+      turned_ranges_.back().second = end;
+    } else {
+      turned_ranges_.emplace_back(begin, end);
+    }
+  }
+  return turned_ranges_;
 }
 
 void SurfelIndex::Query(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,

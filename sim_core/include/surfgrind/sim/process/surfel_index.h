@@ -89,6 +89,17 @@ class SurfelIndex {
   // Allocates only while that list grows to the largest box seen.
   using Range = std::pair<uint32_t, uint32_t>;
   std::span<const Range> CandidateRanges(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi);
+  // An oriented box in W: axis k (row k of R, unit) has half extent half[k] about the centre.
+  struct OrientedBox {
+    Eigen::Matrix3f R;
+    Eigen::Vector3f centre, half;
+  };
+  // CandidateRanges(lo, hi) for [lo, hi] the bounds of `box` in W, less the cells that cannot
+  // meet the box itself: those whose cube (grown by the moves since the build) a face plane of
+  // the box separates from it. A turned box's bounds take in much that the box does not (on
+  // a curved face, half as many surfels again); the cells that remain come in the same order.
+  std::span<const Range> CandidateRanges(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi,
+                                         const OrientedBox& box);
   // The same, as f(begin, end) for each range.
   template <class F>
   void ForEachCandidateRange(const Eigen::Vector3f& lo, const Eigen::Vector3f& hi, F&& f) {
@@ -183,6 +194,11 @@ class SurfelIndex {
   // none since the last build) and the id ranges [begin, end) of its occupied cells, in order.
   std::array<int64_t, 6> cached_box_{0, 0, 0, -1, -1, -1};
   std::vector<Range> cached_ranges_;
+  // The cached box's occupied cells, in order: their centres (W, mm) and id ranges; and the
+  // ranges of those that pass an oriented box's test (the last call's).
+  std::vector<float> cached_cx_, cached_cy_, cached_cz_;
+  std::vector<Range> cached_cells_, turned_ranges_;
+  std::vector<uint8_t> cell_keep_;
   // The hierarchy: node 0 is the root (none if empty); a leaf is one occupied cell (its id range
   // [first, last)), an inner node has children first and last.
   // Grinding moves a point along -n only: by up to `moved` mm, its box grows by moved * down
@@ -253,7 +269,10 @@ void SurfelIndex::ForEachCellWhereInLanes(Keep8&& keep, F&& f) const {
       f(size_t{node.first[j]}, size_t{node.last[j]});
     }
     for (uint32_t m = pass & ~node.leaf; m != 0; m &= m - 1) {
-      stack[top++] = node.first[__builtin_ctz(m)];
+      const uint32_t child = node.first[__builtin_ctz(m)];
+      const char* at = reinterpret_cast<const char*>(&wide_[child]);
+      for (size_t line = 0; line < sizeof(WideNode); line += 64) __builtin_prefetch(at + line);
+      stack[top++] = child;
     }
   }
 }
