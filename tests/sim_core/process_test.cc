@@ -1102,6 +1102,50 @@ TEST(Process, MaterialPressedPastTheGridsEndIsOffTheGridNotACollision) {
   EXPECT_EQ(r.collision_surfels, 0);
 }
 
+TEST(Process, OnACurvedPartTheTurnedWheelFindsWhatIsOffTheGridAsABruteForceCountDoes) {
+  // Half a cylinder (radius 80 mm, axis along z), the contact frame turned with the normal at
+  // 30 degrees round it, the contact plane 2 mm below the stock: material stands in the wheel
+  // past the grid's ends, all within the rubber. The wheel-body check finds it through the
+  // index's hierarchy, with the turned frame's loose boxes and the cells' plane bounds: exactly
+  // the surfels a brute-force count over the whole part finds, under every vector cap.
+  const auto m = Build(testing::HalfCylinder(80, 100), 0.4, 0.2);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  const double phi = 30 * std::numbers::pi / 180;
+  const Eigen::Vector3d n(std::cos(phi), std::sin(phi), 0);
+  Eigen::Matrix3d R_WC;
+  R_WC.col(0) = Eigen::Vector3d::UnitZ().cross(n);
+  R_WC.col(1) = Eigen::Vector3d::UnitZ();
+  R_WC.col(2) = n;
+  ContactPoint cp;
+  cp.p_WC = (80.2 - 2.0) * n + Eigen::Vector3d(0, 0, 50);
+  cp.q_WC = Eigen::Quaterniond(R_WC);
+  cp.force_control = false;
+  cp.infeed_mm = 0;
+  cp.dwell_s = 0;  // measure only
+  for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
+    SCOPED_TRACE(static_cast<int>(cap));
+    const VectorIsa before = LimitVectorIsa(cap);
+    SurfelState state = MakeSurfelState(*m);
+    ProcessSimulation sim(*m, state, wheel, ProcessSpec{});
+    const ContactPointResult r = sim.Step(cp, 0);
+    LimitVectorIsa(before);
+    const ContactGrid& g = sim.last_trace().grid;
+    const Eigen::Matrix3d R_CW = R_WC.transpose();
+    int off_grid = 0, hub = 0;
+    for (size_t i = 0; i < m->size(); ++i) {
+      const Eigen::Vector3d q = R_CW * (state.DisplacedPoint(*m, i).cast<double>() - cp.p_WC);
+      const double depth = q.z() - WheelGap(wheel, q.x(), q.y());
+      off_grid += std::abs(q.x()) > -g.x0_mm + 1e-3 && depth > 2e-3;
+      hub += depth > wheel.rubber_thickness_mm;
+    }
+    EXPECT_GT(off_grid, 300);
+    EXPECT_EQ(hub, 0);
+    EXPECT_NEAR(r.off_grid_surfels, off_grid, 0.002 * off_grid);
+    EXPECT_EQ(r.collision_surfels, 0);
+  }
+}
+
 // Brute force, over every surfel: how many are inside the wheel at this pose and approach,
 // deeper than its rubber (the hub).
 int SurfelsInTheHub(const WorkpieceModel& m, const SurfelState& state, const WheelSpec& wheel,
@@ -1195,9 +1239,12 @@ TEST(ProblemRegions, ARegionRunsOnAcrossTheSeamOfTwoPatches) {
 
 TEST(Process, ATiltedWheelPressesPastTheGridButCollidesWithNothing) {
   // The wheel tilted 10 degrees about the belt direction on a flat plate, pressed with 20 N: its
-  // edge digs in, and the contact is longer than the default grid (2 x 7.1 mm). That is no
-  // collision (the material is in the rubber), but the grid does not cover the contact: off the
-  // grid. A grid 2 x 12 mm long covers it, and then nothing is off the grid.
+  // edge digs in. With sharp edges (edge radius 0) the contact is longer than the default grid
+  // (2 x 7.1 mm): that is no collision (the material is in the rubber), but the grid does not
+  // cover the contact, so it is off the grid, as many surfels as a brute-force count against
+  // the wheel's profile finds. A grid 2 x 12 mm long covers it, and then nothing is off the
+  // grid. The default 3 mm edge radius rounds the edge off: then the contact stays on the
+  // default grid (the plain cylinder would put 30 surfels past its ends).
   const auto m = Build(testing::Plate(), 0.5, 0.2);
   ContactPoint cp;
   cp.p_WC = Eigen::Vector3d(50, 25, 0.2);
@@ -1205,20 +1252,34 @@ TEST(Process, ATiltedWheelPressesPastTheGridButCollidesWithNothing) {
   cp.force_control = true;
   cp.force_n = 20;
   cp.dwell_s = 0;
-  WheelSpec wheel;
-  wheel.model = ContactModel::kWinkler;
-  for (const double half_length_mm : {0.0, 12.0}) {
-    SurfelState state = MakeSurfelState(*m);
-    ProcessSpec process;
-    process.half_length_mm = half_length_mm;
-    ProcessSimulation sim(*m, state, wheel, process);
-    const ContactPointResult r = sim.Step(cp, 0);
-    EXPECT_NEAR(r.force_n, 20, 1e-4);
-    EXPECT_EQ(r.collision_surfels, 0) << half_length_mm;
-    if (half_length_mm == 0) {
-      EXPECT_GT(r.off_grid_surfels, 0);
-    } else {
-      EXPECT_EQ(r.off_grid_surfels, 0);
+  const Eigen::Matrix3d R_CW = cp.q_WC.toRotationMatrix().transpose();
+  for (const double edge_radius_mm : {0.0, 3.0}) {
+    WheelSpec wheel;
+    wheel.model = ContactModel::kWinkler;
+    wheel.edge_radius_mm = edge_radius_mm;
+    for (const double half_length_mm : {0.0, 12.0}) {
+      SCOPED_TRACE(::testing::Message()
+                   << "edge radius " << edge_radius_mm << ", half length " << half_length_mm);
+      SurfelState state = MakeSurfelState(*m);
+      ProcessSpec process;
+      process.half_length_mm = half_length_mm;
+      ProcessSimulation sim(*m, state, wheel, process);
+      const ContactPointResult r = sim.Step(cp, 0);
+      EXPECT_NEAR(r.force_n, 20, 1e-4);
+      EXPECT_EQ(r.collision_surfels, 0);
+      const ContactGrid& g = sim.last_trace().grid;
+      int off_grid = 0;
+      for (size_t i = 0; i < m->size(); ++i) {
+        const Eigen::Vector3d q = R_CW * (state.DisplacedPoint(*m, i).cast<double>() - cp.p_WC);
+        const double depth = q.z() + r.approach_mm - WheelGap(wheel, q.x(), q.y());
+        off_grid += std::abs(q.x()) > -g.x0_mm && depth > 1e-3;
+      }
+      EXPECT_EQ(r.off_grid_surfels, off_grid);
+      if (half_length_mm == 0 && edge_radius_mm == 0) {
+        EXPECT_GT(off_grid, 0);  // a few, at this 0.5 mm spacing
+      } else {
+        EXPECT_EQ(off_grid, 0);
+      }
     }
   }
 }

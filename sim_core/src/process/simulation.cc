@@ -1795,13 +1795,9 @@ ContactPointResult ProcessSimulation::Step(const ContactPoint& cp, int index,
     const float qx = lx[s], qy = ly[s], qz = lz[s];
     const double ud = (qx - grid_.x0_mm) * inv_dx - 0.5;
     const double vd = (qy - grid_.y0_mm) * inv_dy - 0.5;
-    // How far the material stands inside the undeformed wheel's cylinder (<= 0: outside).
-    auto depth_in_cylinder = [&] {
-      const double x = qx;
-      return std::abs(x) < r_wheel
-                 ? qz + cr.approach_mm - (r_wheel - std::sqrt(r_wheel * r_wheel - x * x))
-                 : -INFINITY;
-    };
+    // How far the material stands inside the undeformed wheel (<= 0: outside), its profile
+    // as the contact has it, the rounded edges too (as the wheel-body check counts).
+    auto depth_in_cylinder = [&] { return qz + cr.approach_mm - WheelGap(wheel_, qx, qy); };
     if (ud < -0.5 || vd < -0.5 || ud > nx - 0.5 || vd > ny - 0.5) {
       // Off the contact grid: beside the face there is no wheel, but material inside the
       // wheel's cylinder beyond the grid's length is in contact where none is modelled (in the
