@@ -153,6 +153,53 @@ TEST(SurfelIndex, TheCellHierarchyFindsEverySurfelInABoxAsABruteForceScanDoes) {
   }
 }
 
+TEST(SurfelIndex, EachCellsPointsLieWithinItsLeafBoundAlongAnyDirection) {
+  // A sphere (cells of a curved face) ground on its cap between rounds: along random unit
+  // directions, no displaced point of a cell reaches farther from its bound's centre than
+  // Reach says, and on the cells' nearly flat patches Reach is much less than the plain
+  // radius for directions near the normal (what makes the bound worth having).
+  const auto m = Build(testing::Sphere(20), 0.5, 0.3);
+  SurfelState s = MakeSurfelState(*m);
+  SurfelIndex index(*m, s, 2.0);
+  std::mt19937 rng(17);
+  std::normal_distribution<float> g;
+  size_t cells = 0, flat = 0, tight = 0;  // (flat: cells of more than four, as built)
+  for (int round = 0; round < 3; ++round) {
+    const SurfelIndex::CellOrder order = index.cell_order();
+    const float moved = static_cast<float>(index.moved_mm());
+    index.ForEachCellWhere(
+        [](const SurfelIndex::Box&) { return true; },
+        [&](size_t begin, size_t end, const SurfelIndex::LeafBound& b) {
+          ++cells;
+          for (int d = 0; d < 8; ++d) {
+            Eigen::Vector3f e(g(rng), g(rng), g(rng));
+            if (d == 0) e = Eigen::Vector3f(b.n[0], b.n[1], b.n[2]);  // the normal itself
+            e.normalize();
+            const float dir[3] = {e.x(), e.y(), e.z()};
+            const float reach = SurfelIndex::Reach(b, dir, moved);
+            const Eigen::Vector3f c(b.c[0], b.c[1], b.c[2]);
+            for (size_t k = begin; k < end; ++k) {
+              const float along = std::abs(e.dot(s.DisplacedPoint(*m, order.id[k]) - c));
+              ASSERT_LE(along, reach) << "round " << round << ", cell at " << begin;
+            }
+            if (d == 0 && round == 0 && end - begin > 4) {
+              ++flat;
+              tight += reach < 0.25f * b.r;
+            }
+          }
+        });
+    for (int step = 0; step < 10; ++step) {
+      for (size_t i = 0; i < m->size(); ++i) {
+        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.01f * (round + 1) * (m->p_WB[i].z() - 10);
+      }
+      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
+      index.Refresh(s);
+    }
+  }
+  EXPECT_GT(cells, 1000u);
+  EXPECT_GT(tight, flat * 9 / 10);
+}
+
 TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder) {
   // A sphere: columns of the index hold several layers, so the column table matters.
   const auto m = Build(testing::Sphere(20), 0.5, 0.3);

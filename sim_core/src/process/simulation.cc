@@ -1004,6 +1004,19 @@ __attribute__((always_inline)) inline uint32_t WheelBodyNodeMask(const SurfelInd
   for (int j = 0; j < 8; ++j) mask |= static_cast<uint32_t>(keep[j] & 1) << j;
   return mask;
 }
+// The same test for one box already in C, [lo, hi] (a leaf's tighter bound).
+inline bool WheelBodyBoxMayHold(const float lo[3], const float hi[3], const WheelBodyNodeTest& t) {
+  if (!(hi[1] >= -t.half_w) || !(lo[1] <= t.half_w)) return false;
+  auto meets_disc = [&](float x0, float x1, float z0, float z1) {
+    const float cx = std::max(x0, std::min(0.0f, x1));
+    const float dz = std::max(z0, std::min(t.axis_z, z1)) - t.axis_z;
+    return x0 <= x1 && z0 <= z1 && cx * cx + dz * dz < t.r2;
+  };
+  return meets_disc(std::max(lo[0], t.hx), hi[0], lo[2], hi[2]) ||
+         meets_disc(lo[0], std::min(hi[0], -t.hx), lo[2], hi[2]) ||
+         meets_disc(lo[0], hi[0], std::max(lo[2], t.hz_up), hi[2]) ||
+         meets_disc(lo[0], hi[0], lo[2], std::min(hi[2], -t.hz));
+}
 __attribute__((target("avx2"))) uint32_t WheelBodyNodeMaskAvx2(const SurfelIndex::LaneBoxes& b,
                                                                const WheelBodyNodeTest& t) {
   return WheelBodyNodeMask(b, t);
@@ -1915,7 +1928,24 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
   w.floor = static_cast<float>(0.9 * least_depth - 1e-4);
   const bool avx512 = VectorIsaInUse() == VectorIsa::kAvx512;
   uint32_t picked[64];
-  index_.ForEachCellWhereInLanes(may_hold, [&](size_t begin, size_t end) {
+  // A leaf that passes its box's test is tested again by its plane bound: its points' reach
+  // along each axis of C (SurfelIndex::Reach).
+  const float moved = static_cast<float>(index_.moved_mm());
+  auto leaf_may_hold = [&](const SurfelIndex::LeafBound& b) {
+    float lo[3], hi[3];
+    for (int i = 0; i < 3; ++i) {
+      const float* row = node_test.r + 3 * i;
+      const float m = row[0] * (b.c[0] - node_test.p[0]) + row[1] * (b.c[1] - node_test.p[1]) +
+                      row[2] * (b.c[2] - node_test.p[2]);
+      const float e = SurfelIndex::Reach(b, row, moved);
+      lo[i] = m - e;
+      hi[i] = m + e;
+    }
+    return WheelBodyBoxMayHold(lo, hi, node_test);
+  };
+  index_.ForEachCellWhereInLanes(may_hold, [&](size_t begin, size_t end,
+                                               const SurfelIndex::LeafBound& bound) {
+    if (!leaf_may_hold(bound)) return;
     for (size_t at = begin; at < end; at += 48) {
       const size_t stop = std::min(end, at + 48);  // 48 + 16 lanes of overhang fit `picked`
       const size_t m = avx512 ? WheelBodyAvx512(c, at, stop, w, picked, 0)

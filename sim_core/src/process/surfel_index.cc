@@ -155,7 +155,23 @@ void SurfelIndex::BuildHierarchy(const SurfelState& state) {
       down = down.cwiseMax(n);
       up = up.cwiseMax(-n);
     }
-    hier_cells_.push_back({b, down, up, begin_[slot], end_[slot]});
+    // The leaf bound: the mean normal, and the points' reach from the box's centre, along it
+    // and in all.
+    Eigen::Vector3f mean = Eigen::Vector3f::Zero();
+    for (uint32_t k = begin_[slot]; k < end_[slot]; ++k) mean += model_.n_W[ids_[k]];
+    const float norm = mean.norm();
+    mean =
+        norm > 0 && std::isfinite(norm) ? Eigen::Vector3f(mean / norm) : Eigen::Vector3f::UnitZ();
+    const Eigen::Vector3f centre = 0.5f * (b.lo + b.hi);
+    float r = 0, h = 0;
+    for (uint32_t k = begin_[slot]; k < end_[slot]; ++k) {
+      const Eigen::Vector3f t = state.DisplacedPoint(model_, ids_[k]) - centre;
+      r = std::max(r, t.norm());
+      h = std::max(h, std::abs(t.dot(mean)));
+    }
+    LeafBound bound{{centre.x(), centre.y(), centre.z()}, {mean.x(), mean.y(), mean.z()}, r, h};
+    if (!std::isfinite(r) || !std::isfinite(h)) bound.r = bound.h = INFINITY;  // no bound
+    hier_cells_.push_back({b, down, up, begin_[slot], end_[slot], bound});
   }
   // Room for rebuilds, whose cells barely change, without allocating (as the column table).
   if (nodes_.capacity() == 0) {
@@ -166,7 +182,11 @@ void SurfelIndex::BuildHierarchy(const SurfelState& state) {
   wide_.clear();
   if (hier_cells_.empty()) return;
   BuildNode(0, static_cast<uint32_t>(hier_cells_.size()));
-  if (wide_.capacity() == 0) wide_.reserve(nodes_.capacity() / 4 + 16);  // (as above)
+  if (wide_.capacity() == 0) {  // (as above)
+    wide_.reserve(nodes_.capacity() / 4 + 16);
+    leaf_bounds_.reserve(kLanes * wide_.capacity());
+  }
+  leaf_bounds_.clear();
   BuildWide(0);
 }
 
@@ -199,6 +219,7 @@ uint32_t SurfelIndex::BuildWide(uint32_t node) {
   }
   const uint32_t at = static_cast<uint32_t>(wide_.size());
   wide_.emplace_back();
+  leaf_bounds_.resize(size_t{kLanes} * wide_.size());
   for (int j = 0; j < kLanes; ++j) {
     const bool used = j < count;
     const Node& k = nodes_[kids[used ? j : 0]];
@@ -209,6 +230,7 @@ uint32_t SurfelIndex::BuildWide(uint32_t node) {
       w.down[a][j] = used ? k.down[a] : 0.0f;
       w.up[a][j] = used ? k.up[a] : 0.0f;
     }
+    if (used && k.leaf) leaf_bounds_[size_t{kLanes} * at + j] = k.bound;
     w.first[j] = used && k.leaf ? k.first : 0;
     w.last[j] = used && k.leaf ? k.last : 0;
     w.used |= static_cast<uint32_t>(used) << j;
@@ -229,7 +251,7 @@ uint32_t SurfelIndex::BuildNode(uint32_t begin, uint32_t end) {
   nodes_.emplace_back();
   if (end - begin == 1) {
     const HierCell& c = hier_cells_[begin];
-    nodes_[at] = {c.box, c.down, c.up, c.begin, c.end, true};
+    nodes_[at] = {c.box, c.down, c.up, c.begin, c.end, true, c.bound};
     return at;
   }
   Eigen::Vector3f lo = Eigen::Vector3f::Constant(INFINITY), hi = -lo;

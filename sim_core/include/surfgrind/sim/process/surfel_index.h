@@ -27,6 +27,7 @@
 #include <cmath>
 #include <cstdint>
 #include <span>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -124,6 +125,22 @@ class SurfelIndex {
   struct LaneBoxes {
     float lo[3][kLanes], hi[3][kLanes];  // [axis][lane], W, mm
   };
+  // f may take a third argument, the cell's LeafBound: its displaced points as built lie within
+  // r of c and within h of the plane through c normal to n (their mean normal), W, mm; a point
+  // moved by m since lies within r + m and h + m. (A curved face's cell is nearly flat: the
+  // plane bounds its height in a turned frame far better than its box.)
+  struct LeafBound {
+    float c[3], n[3], r, h;
+  };
+  // How far the points of a cell reach from its bound's centre c along the unit direction e,
+  // moved by up to `moved` mm since the build: |e.(p - c)| <= min(r, |e.n| h + |e x n| r), both
+  // grown by the move (and a hair for float rounding).
+  static float Reach(const LeafBound& b, const float e[3], float moved) {
+    const float r = b.r + moved + 1e-4f, h = b.h + moved + 1e-4f;
+    const float along = std::abs(e[0] * b.n[0] + e[1] * b.n[1] + e[2] * b.n[2]);
+    const float across = std::sqrt(std::max(0.0f, 1.0f - along * along));
+    return std::min(r, along * h + across * r) * 1.0001f;
+  }
   template <class Keep8, class F>
   void ForEachCellWhereInLanes(Keep8&& keep, F&& f) const;
 
@@ -209,6 +226,7 @@ class SurfelIndex {
     Eigen::Vector3f down, up;
     uint32_t first = 0, last = 0;
     bool leaf = false;
+    LeafBound bound{};  // of a leaf
   };
   std::vector<Node> nodes_;  // scratch for the build: the binary tree, then collapsed
   // The hierarchy as traversed: the binary tree collapsed to up to kLanes children a node
@@ -221,11 +239,13 @@ class SurfelIndex {
     uint32_t used = 0, leaf = 0;  // bit masks over the lanes
   };
   std::vector<WideNode> wide_;
+  std::vector<LeafBound> leaf_bounds_;  // lane j of wide_[k]: leaf_bounds_[kLanes * k + j]
   // Scratch for the build: the occupied cells' boxes and id ranges, reordered by the splits.
   struct HierCell {
     Box box;
     Eigen::Vector3f down, up;
     uint32_t begin, end;
+    LeafBound bound;
   };
   std::vector<HierCell> hier_cells_;
 };
@@ -256,7 +276,8 @@ void SurfelIndex::ForEachCellWhereInLanes(Keep8&& keep, F&& f) const {
   stack[top++] = 0;
   LaneBoxes grown;
   while (top > 0) {
-    const WideNode& node = wide_[stack[--top]];
+    const uint32_t at = stack[--top];
+    const WideNode& node = wide_[at];
     for (int a = 0; a < 3; ++a) {
       for (int j = 0; j < kLanes; ++j) {
         grown.lo[a][j] = node.lo[a][j] - moved * node.down[a][j] - kRounding;
@@ -266,12 +287,16 @@ void SurfelIndex::ForEachCellWhereInLanes(Keep8&& keep, F&& f) const {
     const uint32_t pass = static_cast<uint32_t>(keep(grown)) & node.used;
     for (uint32_t m = pass & node.leaf; m != 0; m &= m - 1) {
       const int j = __builtin_ctz(m);
-      f(size_t{node.first[j]}, size_t{node.last[j]});
+      if constexpr (std::is_invocable_v<F, size_t, size_t, const LeafBound&>) {
+        f(size_t{node.first[j]}, size_t{node.last[j]}, leaf_bounds_[size_t{kLanes} * at + j]);
+      } else {
+        f(size_t{node.first[j]}, size_t{node.last[j]});
+      }
     }
     for (uint32_t m = pass & ~node.leaf; m != 0; m &= m - 1) {
       const uint32_t child = node.first[__builtin_ctz(m)];
-      const char* at = reinterpret_cast<const char*>(&wide_[child]);
-      for (size_t line = 0; line < sizeof(WideNode); line += 64) __builtin_prefetch(at + line);
+      const char* line_at = reinterpret_cast<const char*>(&wide_[child]);
+      for (size_t line = 0; line < sizeof(WideNode); line += 64) __builtin_prefetch(line_at + line);
       stack[top++] = child;
     }
   }
