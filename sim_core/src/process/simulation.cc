@@ -1572,6 +1572,46 @@ __attribute__((target("avx2"))) void LowerSurfelsAvx2(Lowering& w) {
       run = _mm256_movemask_epi8(_mm256_cmpeq_epi32(
                 ids, _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(i0)), iota))) == -1;
     }
+    if (!run && c + 4 <= w.n) {
+      // Four, where a row of the cell is shorter than eight or starts out of step with the
+      // entries (a curved face's rows cross the index's cells at a slant): the same operations
+      // as eight, in half the lanes.
+      const uint32_t a0 = w.lowered_at[c];
+      const __m128i at = _mm_loadu_si128(reinterpret_cast<const __m128i*>(w.lowered_at + c));
+      const __m128 d4 = _mm_loadu_ps(w.lowered_mm + c);
+      const __m128i iota4 = _mm256_castsi256_si128(iota);
+      bool four = _mm_movemask_epi8(_mm_cmpeq_epi32(
+                      at, _mm_add_epi32(_mm_set1_epi32(static_cast<int>(a0)), iota4))) == 0xffff &&
+                  _mm_movemask_ps(_mm_cmpgt_ps(d4, _mm_setzero_ps())) == 0xf;
+      uint32_t j0 = 0;
+      if (four) {
+        j0 = w.cell_id[a0];
+        const __m128i ids = _mm_loadu_si128(reinterpret_cast<const __m128i*>(w.cell_id + a0));
+        four = _mm_movemask_epi8(_mm_cmpeq_epi32(
+                   ids, _mm_add_epi32(_mm_set1_epi32(static_cast<int>(j0)), iota4))) == 0xffff;
+      }
+      if (four) {
+        const __m128 d_new = _mm_sub_ps(_mm_loadu_ps(w.d_state + j0), d4);
+        _mm_storeu_ps(w.d_state + j0, d_new);
+        _mm_storeu_ps(w.d_cell + a0, d_new);
+        const __m256d v =
+            _mm256_mul_pd(_mm256_cvtps_pd(d4), _mm256_cvtps_pd(_mm_loadu_ps(w.area + j0)));
+        const __m256i rotate = _mm256_load_si256(reinterpret_cast<const __m256i*>(kRotate[c & 3]));
+        volume = _mm256_add_pd(
+            volume, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), rotate)));
+        moved = _mm256_max_pd(
+            _mm256_sub_pd(_mm256_cvtps_pd(_mm_loadu_ps(w.d_build + j0)), _mm256_cvtps_pd(d_new)),
+            moved);
+        _mm_storeu_si128(reinterpret_cast<__m128i*>(w.last_touch + j0), _mm_set1_epi32(w.index));
+        uint32_t listed;
+        std::memcpy(&listed, w.dirty_flag + j0, sizeof listed);
+        if (listed != 0x01010101u) {
+          for (uint32_t k = 0; k < 4; ++k) ListDirty(w, j0 + k);
+        }
+        c += 4;
+        continue;
+      }
+    }
     if (!run) {
       double v, move;
       if (LowerOne(w, c, v, move)) {
