@@ -446,15 +446,16 @@ std::string ReplaceAll(std::string s, const std::string& from, const std::string
 }
 
 TEST(SimulationResult, RejectsAContactThatRunsPastTheGridNamingTheFieldToRaise) {
-  // The wheel tilted 10 degrees about the belt direction: its edge digs in and the contact runs
-  // past the default grid's ends (+-7.0711 mm = sqrt(2 R 0.5 mm)). Nothing collides, but the
-  // contact is not modelled there: REJECTED, one warning for the run, and the field to raise. A
-  // grid of +-12 mm holds it: PASS within a wide band.
-  const std::string tilted =
-      ReplaceAll(TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"tilted", {20, 30}}}),
-                 R"("orientation": {"w": 1, "x": 0, "y": 0, "z": 0})",
-                 R"("orientation": {"w": 0.9961946981, "x": 0.0871557427, "y": 0, "z": 0})");
-  const v1::SimulationResult short_grid = SimulateJob(tilted).result;
+  // The wheel pressed 0.8 mm into the stock under position control: the undeformed wheel meets
+  // the plate out to x = +-sqrt(2 R 0.8 mm) = +-8.94 mm, past the default grid's ends
+  // (+-7.0711 mm = sqrt(2 R 0.5 mm)). Nothing collides, but the contact is not modelled there:
+  // REJECTED, one warning for the run, and the field to raise. A grid of the length the reason
+  // suggests holds it: PASS within a wide band. (A wheel tilted 10 degrees at 20 N served here
+  // once, but against the wheel's profile its rounded edge stays on the grid.)
+  const std::string deep =
+      ReplaceAll(TwoPatchJob(R"({ "lowerMm": -1, "upperMm": 1 })", {{"deep", {20, 30}}}),
+                 R"("forceN": 20)", R"("infeedMm": 0.8)");
+  const v1::SimulationResult short_grid = SimulateJob(deep).result;
   EXPECT_EQ(short_grid.verdict(), v1::REJECTED);
   EXPECT_EQ(short_grid.collision_points(), 0u);
   EXPECT_EQ(short_grid.off_grid_points(), short_grid.contact_points());
@@ -477,7 +478,7 @@ TEST(SimulationResult, RejectsAContactThatRunsPastTheGridNamingTheFieldToRaise) 
   EXPECT_LT(suggested, 20) << reason;
   const v1::SimulationResult long_grid =
       SimulateJob(
-          Replace(tilted, R"("process": {)",
+          Replace(deep, R"("process": {)",
                   R"("process": { "contactHalfLengthMm": )" + FormatNumber(suggested) + ","))
           .result;
   EXPECT_EQ(long_grid.off_grid_points(), 0u) << suggested;
