@@ -955,7 +955,8 @@ SURFGRIND_AVX512 size_t WheelBodyAvx512(const SurfelIndex::CellOrder c, size_t b
 // a box hold material inside the undeformed wheel, outside the search box? Only if its bounds
 // in C (conservative: the rotated box's bounding box), cut to the wheel's width, reach out of
 // the search box (whose y range holds the wheel's width: hy >= W / 2) and into the cylinder's
-// disc: the slabs beyond the search box's x and z faces. Returns the lanes' bit mask.
+// disc: the slabs beyond the search box's x and z faces. Returns the lanes' bit mask. A leaf's
+// tighter bound, a box already in C, takes the second half of the test (WheelBodyMaskInC).
 struct WheelBodyNodeTest {
   float r[9], p[3];          // R_CW (row-major) and p_WC
   float half_w, axis_z, r2;  // the wheel's half width, its axis's z in C, R^2
@@ -963,25 +964,10 @@ struct WheelBodyNodeTest {
 };
 using Lanes8f = float __attribute__((vector_size(32)));
 using Lanes8i = int32_t __attribute__((vector_size(32)));
-__attribute__((always_inline)) inline uint32_t WheelBodyNodeMask(const SurfelIndex::LaneBoxes& b,
-                                                                 const WheelBodyNodeTest& t) {
-  static_assert(SurfelIndex::kLanes == 8);
-  Lanes8f c[3], h[3];
-  for (int a = 0; a < 3; ++a) {
-    Lanes8f lo, hi;
-    std::memcpy(&lo, b.lo[a], sizeof lo);
-    std::memcpy(&hi, b.hi[a], sizeof hi);
-    c[a] = 0.5f * (lo + hi) - t.p[a];
-    h[a] = 0.5f * (hi - lo);
-  }
-  Lanes8f lo[3], hi[3];
-  for (int i = 0; i < 3; ++i) {
-    const float* r = t.r + 3 * i;
-    const Lanes8f m = r[0] * c[0] + r[1] * c[1] + r[2] * c[2];
-    const Lanes8f e = std::abs(r[0]) * h[0] + std::abs(r[1]) * h[1] + std::abs(r[2]) * h[2];
-    lo[i] = m - e;
-    hi[i] = m + e;
-  }
+// The test of eight boxes already in C, [lo, hi] per axis.
+__attribute__((always_inline)) inline uint32_t WheelBodyMaskInC(const Lanes8f lo[3],
+                                                                const Lanes8f hi[3],
+                                                                const WheelBodyNodeTest& t) {
   // The slabs' rectangles [x0, x1] x [z0, z1] (in the plane y = const); one meets the wheel's
   // disc if its point nearest the axis is inside. (No helper returns a vector: GCC's -Wpsabi
   // would warn of the baseline version's ABI.)
@@ -1004,18 +990,26 @@ __attribute__((always_inline)) inline uint32_t WheelBodyNodeMask(const SurfelInd
   for (int j = 0; j < 8; ++j) mask |= static_cast<uint32_t>(keep[j] & 1) << j;
   return mask;
 }
-// The same test for one box already in C, [lo, hi] (a leaf's tighter bound).
-inline bool WheelBodyBoxMayHold(const float lo[3], const float hi[3], const WheelBodyNodeTest& t) {
-  if (!(hi[1] >= -t.half_w) || !(lo[1] <= t.half_w)) return false;
-  auto meets_disc = [&](float x0, float x1, float z0, float z1) {
-    const float cx = std::max(x0, std::min(0.0f, x1));
-    const float dz = std::max(z0, std::min(t.axis_z, z1)) - t.axis_z;
-    return x0 <= x1 && z0 <= z1 && cx * cx + dz * dz < t.r2;
-  };
-  return meets_disc(std::max(lo[0], t.hx), hi[0], lo[2], hi[2]) ||
-         meets_disc(lo[0], std::min(hi[0], -t.hx), lo[2], hi[2]) ||
-         meets_disc(lo[0], hi[0], std::max(lo[2], t.hz_up), hi[2]) ||
-         meets_disc(lo[0], hi[0], lo[2], std::min(hi[2], -t.hz));
+__attribute__((always_inline)) inline uint32_t WheelBodyNodeMask(const SurfelIndex::LaneBoxes& b,
+                                                                 const WheelBodyNodeTest& t) {
+  static_assert(SurfelIndex::kLanes == 8);
+  Lanes8f c[3], h[3];
+  for (int a = 0; a < 3; ++a) {
+    Lanes8f lo, hi;
+    std::memcpy(&lo, b.lo[a], sizeof lo);
+    std::memcpy(&hi, b.hi[a], sizeof hi);
+    c[a] = 0.5f * (lo + hi) - t.p[a];
+    h[a] = 0.5f * (hi - lo);
+  }
+  Lanes8f lo[3], hi[3];
+  for (int i = 0; i < 3; ++i) {
+    const float* r = t.r + 3 * i;
+    const Lanes8f m = r[0] * c[0] + r[1] * c[1] + r[2] * c[2];
+    const Lanes8f e = std::abs(r[0]) * h[0] + std::abs(r[1]) * h[1] + std::abs(r[2]) * h[2];
+    lo[i] = m - e;
+    hi[i] = m + e;
+  }
+  return WheelBodyMaskInC(lo, hi, t);
 }
 __attribute__((target("avx2"))) uint32_t WheelBodyNodeMaskAvx2(const SurfelIndex::LaneBoxes& b,
                                                                const WheelBodyNodeTest& t) {
@@ -1538,6 +1532,19 @@ void LowerSurfelsScalar(Lowering& w) {
     w.moved = std::max(w.moved, move);
   }
 }
+// Four lowered entries c .. c + 3 into the running sums: their volumes dd * area (in double) to
+// sum (c + k) mod 4 each, in entry order (the products rotated into the sums' lanes by
+// `rotate`, the row of kRotate for c mod 4), and their moves d_build - d_new to the largest.
+__attribute__((target("avx2"), always_inline)) inline void AddLowered4(__m256d& volume,
+                                                                       __m256d& moved,
+                                                                       __m256i rotate, __m128 dd,
+                                                                       __m128 area, __m128 d_build,
+                                                                       __m128 d_new) {
+  const __m256d v = _mm256_mul_pd(_mm256_cvtps_pd(dd), _mm256_cvtps_pd(area));
+  volume = _mm256_add_pd(volume,
+                         _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), rotate)));
+  moved = _mm256_max_pd(_mm256_sub_pd(_mm256_cvtps_pd(d_build), _mm256_cvtps_pd(d_new)), moved);
+}
 // Eight entries at a time where they are eight consecutive positions of eight consecutive ids
 // (a row of surfels in an index cell: most of them), all lowered; else entry by entry. The
 // same operations on each entry, and each volume sum adds its entries in the same order (the
@@ -1594,14 +1601,9 @@ __attribute__((target("avx2"))) void LowerSurfelsAvx2(Lowering& w) {
         const __m128 d_new = _mm_sub_ps(_mm_loadu_ps(w.d_state + j0), d4);
         _mm_storeu_ps(w.d_state + j0, d_new);
         _mm_storeu_ps(w.d_cell + a0, d_new);
-        const __m256d v =
-            _mm256_mul_pd(_mm256_cvtps_pd(d4), _mm256_cvtps_pd(_mm_loadu_ps(w.area + j0)));
-        const __m256i rotate = _mm256_load_si256(reinterpret_cast<const __m256i*>(kRotate[c & 3]));
-        volume = _mm256_add_pd(
-            volume, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), rotate)));
-        moved = _mm256_max_pd(
-            _mm256_sub_pd(_mm256_cvtps_pd(_mm_loadu_ps(w.d_build + j0)), _mm256_cvtps_pd(d_new)),
-            moved);
+        AddLowered4(volume, moved,
+                    _mm256_load_si256(reinterpret_cast<const __m256i*>(kRotate[c & 3])), d4,
+                    _mm_loadu_ps(w.area + j0), _mm_loadu_ps(w.d_build + j0), d_new);
         _mm_storeu_si128(reinterpret_cast<__m128i*>(w.last_touch + j0), _mm_set1_epi32(w.index));
         uint32_t listed;
         std::memcpy(&listed, w.dirty_flag + j0, sizeof listed);
@@ -1628,21 +1630,12 @@ __attribute__((target("avx2"))) void LowerSurfelsAvx2(Lowering& w) {
     _mm256_storeu_ps(w.d_state + i0, d_new);
     _mm256_storeu_ps(w.d_cell + at0, d_new);
     const __m256 area = _mm256_loadu_ps(w.area + i0), d_build = _mm256_loadu_ps(w.d_build + i0);
-    const __m256d v_lo = _mm256_mul_pd(_mm256_cvtps_pd(_mm256_castps256_ps128(dd)),
-                                       _mm256_cvtps_pd(_mm256_castps256_ps128(area)));
-    const __m256d v_hi = _mm256_mul_pd(_mm256_cvtps_pd(_mm256_extractf128_ps(dd, 1)),
-                                       _mm256_cvtps_pd(_mm256_extractf128_ps(area, 1)));
+    // Entries c + 4 .. c + 7 go to the same sums as c .. c + 3: the same rotation.
     const __m256i rotate = _mm256_load_si256(reinterpret_cast<const __m256i*>(kRotate[c & 3]));
-    volume = _mm256_add_pd(
-        volume, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v_lo), rotate)));
-    volume = _mm256_add_pd(
-        volume, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v_hi), rotate)));
-    const __m256d m_lo = _mm256_sub_pd(_mm256_cvtps_pd(_mm256_castps256_ps128(d_build)),
-                                       _mm256_cvtps_pd(_mm256_castps256_ps128(d_new)));
-    const __m256d m_hi = _mm256_sub_pd(_mm256_cvtps_pd(_mm256_extractf128_ps(d_build, 1)),
-                                       _mm256_cvtps_pd(_mm256_extractf128_ps(d_new, 1)));
-    moved = _mm256_max_pd(m_lo, moved);
-    moved = _mm256_max_pd(m_hi, moved);
+    AddLowered4(volume, moved, rotate, _mm256_castps256_ps128(dd), _mm256_castps256_ps128(area),
+                _mm256_castps256_ps128(d_build), _mm256_castps256_ps128(d_new));
+    AddLowered4(volume, moved, rotate, _mm256_extractf128_ps(dd, 1), _mm256_extractf128_ps(area, 1),
+                _mm256_extractf128_ps(d_build, 1), _mm256_extractf128_ps(d_new, 1));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(w.last_touch + i0), index);
     uint64_t listed;
     std::memcpy(&listed, w.dirty_flag + i0, sizeof listed);
@@ -1972,16 +1965,17 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
   // along each axis of C (SurfelIndex::Reach).
   const float moved = static_cast<float>(index_.moved_mm());
   auto leaf_may_hold = [&](const SurfelIndex::LeafBound& b) {
-    float lo[3], hi[3];
+    const Lanes8f zero = {};
+    Lanes8f lo[3], hi[3];
     for (int i = 0; i < 3; ++i) {
       const float* row = node_test.r + 3 * i;
       const float m = row[0] * (b.c[0] - node_test.p[0]) + row[1] * (b.c[1] - node_test.p[1]) +
                       row[2] * (b.c[2] - node_test.p[2]);
       const float e = SurfelIndex::Reach(b, row, moved);
-      lo[i] = m - e;
-      hi[i] = m + e;
+      lo[i] = zero + (m - e);  // the one box in every lane
+      hi[i] = zero + (m + e);
     }
-    return WheelBodyBoxMayHold(lo, hi, node_test);
+    return (WheelBodyMaskInC(lo, hi, node_test) & 1) != 0;
   };
   index_.ForEachCellWhereInLanes(may_hold, [&](size_t begin, size_t end,
                                                const SurfelIndex::LeafBound& bound) {
