@@ -403,9 +403,10 @@ struct WindowAcc<16> {
 struct WindowAt {
   int32_t at = -1, row = -1, col = 0;
 };
-// Stores the window, if any, and leaves none in the registers.
-template <int L>
-inline void StoreWindow(WindowAcc<L>& acc, WindowAt& w, float* wsum, float* zsum, size_t row) {
+// Stores the window, if any, and leaves none in the registers. (Acc: a window's accumulators in
+// some layout, with Load and Store as WindowAcc has them.)
+template <class Acc>
+inline void StoreWindow(Acc& acc, WindowAt& w, float* wsum, float* zsum, size_t row) {
   if (w.at >= 0) acc.Store(wsum + w.at, zsum + w.at, row);
   w = WindowAt{};
 }
@@ -413,9 +414,9 @@ inline void StoreWindow(WindowAcc<L>& acc, WindowAt& w, float* wsum, float* zsum
 // Moves the window, if it must, to serve a point of rows js, js + 1 and first column is0: it
 // serves while the point's rows are its rows and its four columns fall in its sixteen. A move
 // stores the window and loads the next.
-template <int L>
-inline void ServePoint(WindowAcc<L>& acc, WindowAt& w, int32_t js, int32_t is0, float* wsum,
-                       float* zsum, size_t row) {
+template <class Acc>
+inline void ServePoint(Acc& acc, WindowAt& w, int32_t js, int32_t is0, float* wsum, float* zsum,
+                       size_t row) {
   if (js == w.row && is0 >= w.col && is0 <= w.col + 12) return;
   StoreWindow(acc, w, wsum, zsum, row);
   w.row = js;
