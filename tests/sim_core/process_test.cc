@@ -153,6 +153,66 @@ TEST(SurfelIndex, TheCellHierarchyFindsEverySurfelInABoxAsABruteForceScanDoes) {
   }
 }
 
+TEST(SurfelIndex, EveryNodesPlaneBoundHoldsItsCellsPointsInAThinSlabQuery) {
+  // The hierarchy asked for thin slabs |e.p - t| <= w along random unit directions e, a lane
+  // kept only if its plane bound reaches the slab (Reach along e, grown by the move): every
+  // surfel whose displaced point is in the slab must be in a visited cell, on a sphere ground
+  // on its cap between rounds (the bounds of nodes, built from their children's, must hold
+  // what the cells hold). Most inner nodes' bounds must be much flatter than round, else they
+  // would prune nothing.
+  const auto m = Build(testing::Sphere(20), 0.5, 0.3);
+  SurfelState s = MakeSurfelState(*m);
+  SurfelIndex index(*m, s, 2.0);
+  std::mt19937 rng(23);
+  std::normal_distribution<float> g;
+  std::uniform_real_distribution<float> offset(-19, 19), width(0.05f, 1.0f);
+  size_t inner = 0, flat_inner = 0, pruned = 0;
+  for (int round = 0; round < 3; ++round) {
+    const SurfelIndex::CellOrder order = index.cell_order();
+    for (int q = 0; q < 60; ++q) {
+      Eigen::Vector3f e(g(rng), g(rng), g(rng));
+      e.normalize();
+      const float dir[3] = {e.x(), e.y(), e.z()};
+      const float t = offset(rng), w = width(rng);
+      std::vector<uint8_t> visited(m->size(), 0);
+      index.ForEachCellWhereInLanes(
+          [&](const SurfelIndex::LaneBoxes&, const SurfelIndex::LaneBounds& b, float moved) {
+            uint32_t mask = 0;
+            for (int j = 0; j < SurfelIndex::kLanes; ++j) {
+              const SurfelIndex::PlaneBound lane = b.Lane(j);
+              const float along = e.dot(Eigen::Vector3f(lane.c[0], lane.c[1], lane.c[2])) - t;
+              const bool keep = std::abs(along) <= SurfelIndex::Reach(lane, dir, moved) + w;
+              mask |= static_cast<uint32_t>(keep) << j;
+              pruned += !keep;
+              if (q == 0 && lane.r > 0 && lane.r > 3.0f) {  // wider than a cell: a node's
+                ++inner;
+                flat_inner += lane.h < 0.5f * lane.r;
+              }
+            }
+            return mask;
+          },
+          [&](size_t begin, size_t end) {
+            for (size_t k = begin; k < end; ++k) ++visited[order.id[k]];
+          });
+      for (size_t i = 0; i < m->size(); ++i) {
+        if (std::abs(e.dot(s.DisplacedPoint(*m, i)) - t) <= w) {
+          ASSERT_TRUE(visited[i]) << "round " << round << ", query " << q << ", surfel " << i;
+        }
+      }
+    }
+    for (int step = 0; step < 10; ++step) {
+      for (size_t i = 0; i < m->size(); ++i) {
+        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.01f * (round + 1) * (m->p_WB[i].z() - 10);
+      }
+      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
+      index.Refresh(s);
+    }
+  }
+  EXPECT_GT(pruned, 1000u);
+  EXPECT_GT(inner, 20u);
+  EXPECT_GT(flat_inner, inner / 2);
+}
+
 TEST(SurfelIndex, EachCellsPointsLieWithinItsLeafBoundAlongAnyDirection) {
   // A sphere (cells of a curved face) ground on its cap between rounds: along random unit
   // directions, no displaced point of a cell reaches farther from its bound's centre than
@@ -169,7 +229,7 @@ TEST(SurfelIndex, EachCellsPointsLieWithinItsLeafBoundAlongAnyDirection) {
     const float moved = static_cast<float>(index.moved_mm());
     index.ForEachCellWhere(
         [](const SurfelIndex::Box&) { return true; },
-        [&](size_t begin, size_t end, const SurfelIndex::LeafBound& b) {
+        [&](size_t begin, size_t end, const SurfelIndex::PlaneBound& b) {
           ++cells;
           for (int d = 0; d < 8; ++d) {
             Eigen::Vector3f e(g(rng), g(rng), g(rng));

@@ -953,10 +953,10 @@ SURFGRIND_AVX512 size_t WheelBodyAvx512(const SurfelIndex::CellOrder c, size_t b
 
 // The wheel-body check's node test, for the eight boxes (in W) of a node's children at once: may
 // a box hold material inside the undeformed wheel, outside the search box? Only if its bounds
-// in C (conservative: the rotated box's bounding box), cut to the wheel's width, reach out of
-// the search box (whose y range holds the wheel's width: hy >= W / 2) and into the cylinder's
-// disc: the slabs beyond the search box's x and z faces. Returns the lanes' bit mask. A leaf's
-// tighter bound, a box already in C, takes the second half of the test (WheelBodyMaskInC).
+// in C (conservative: the rotated box's bounding box, cut to its plane bound's reach), cut to
+// the wheel's width, reach out of the search box (whose y range holds the wheel's width:
+// hy >= W / 2) and into the cylinder's disc: the slabs beyond the search box's x and z faces.
+// Returns the lanes' bit mask.
 struct WheelBodyNodeTest {
   float r[9], p[3];          // R_CW (row-major) and p_WC
   float half_w, axis_z, r2;  // the wheel's half width, its axis's z in C, R^2
@@ -990,33 +990,68 @@ __attribute__((always_inline)) inline uint32_t WheelBodyMaskInC(const Lanes8f lo
   for (int j = 0; j < 8; ++j) mask |= static_cast<uint32_t>(keep[j] & 1) << j;
   return mask;
 }
+// Square roots of eight lanes, as two SSE halves (baseline x86-64 has them).
+__attribute__((always_inline)) inline void SqrtLanes(Lanes8f& v) {
+  using Half = float __attribute__((vector_size(16)));
+  const Half lo = __builtin_ia32_sqrtps(Half{v[0], v[1], v[2], v[3]});
+  const Half hi = __builtin_ia32_sqrtps(Half{v[4], v[5], v[6], v[7]});
+  v = __builtin_shufflevector(lo, hi, 0, 1, 2, 3, 4, 5, 6, 7);
+}
+// The boxes' bounds in C, cut to the children's plane bounds' reach along each axis of C
+// (SurfelIndex::Reach, lane by lane: both hold every point), then the test in C.
 __attribute__((always_inline)) inline uint32_t WheelBodyNodeMask(const SurfelIndex::LaneBoxes& b,
+                                                                 const SurfelIndex::LaneBounds& pb,
+                                                                 float moved,
                                                                  const WheelBodyNodeTest& t) {
   static_assert(SurfelIndex::kLanes == 8);
-  Lanes8f c[3], h[3];
+  Lanes8f c[3], h[3], bc[3], bn[3];
   for (int a = 0; a < 3; ++a) {
     Lanes8f lo, hi;
     std::memcpy(&lo, b.lo[a], sizeof lo);
     std::memcpy(&hi, b.hi[a], sizeof hi);
     c[a] = 0.5f * (lo + hi) - t.p[a];
     h[a] = 0.5f * (hi - lo);
+    std::memcpy(&bc[a], pb.c[a], sizeof bc[a]);
+    std::memcpy(&bn[a], pb.n[a], sizeof bn[a]);
+    bc[a] -= t.p[a];
   }
+  Lanes8f br, bh;
+  std::memcpy(&br, pb.r, sizeof br);
+  std::memcpy(&bh, pb.h, sizeof bh);
+  br += moved + 1e-4f;
+  bh += moved + 1e-4f;
+  const Lanes8f zero = {};
   Lanes8f lo[3], hi[3];
   for (int i = 0; i < 3; ++i) {
     const float* r = t.r + 3 * i;
     const Lanes8f m = r[0] * c[0] + r[1] * c[1] + r[2] * c[2];
     const Lanes8f e = std::abs(r[0]) * h[0] + std::abs(r[1]) * h[1] + std::abs(r[2]) * h[2];
-    lo[i] = m - e;
-    hi[i] = m + e;
+    // The plane bound's reach along this axis, as Reach has it (a lane with no bound, r = inf,
+    // reaches inf: the comparisons fall to r where a product is NaN).
+    const Lanes8f dot = r[0] * bn[0] + r[1] * bn[1] + r[2] * bn[2];
+    const Lanes8f along = dot < zero ? -dot : dot;
+    Lanes8f across = 1.0f - along * along;
+    across = across > zero ? across : zero;
+    SqrtLanes(across);
+    const Lanes8f tilted = along * bh + across * br;
+    const Lanes8f reach = (tilted < br ? tilted : br) * 1.0001f;
+    const Lanes8f mb = r[0] * bc[0] + r[1] * bc[1] + r[2] * bc[2];
+    const Lanes8f box_lo = m - e, box_hi = m + e, bound_lo = mb - reach, bound_hi = mb + reach;
+    lo[i] = box_lo > bound_lo ? box_lo : bound_lo;
+    hi[i] = box_hi < bound_hi ? box_hi : bound_hi;
   }
   return WheelBodyMaskInC(lo, hi, t);
 }
 __attribute__((target("avx2"))) uint32_t WheelBodyNodeMaskAvx2(const SurfelIndex::LaneBoxes& b,
+                                                               const SurfelIndex::LaneBounds& pb,
+                                                               float moved,
                                                                const WheelBodyNodeTest& t) {
-  return WheelBodyNodeMask(b, t);
+  return WheelBodyNodeMask(b, pb, moved, t);
 }
-uint32_t WheelBodyNodeMaskBaseline(const SurfelIndex::LaneBoxes& b, const WheelBodyNodeTest& t) {
-  return WheelBodyNodeMask(b, t);
+uint32_t WheelBodyNodeMaskBaseline(const SurfelIndex::LaneBoxes& b,
+                                   const SurfelIndex::LaneBounds& pb, float moved,
+                                   const WheelBodyNodeTest& t) {
+  return WheelBodyNodeMask(b, pb, moved, t);
 }
 
 // --- Removal ----------------------------------------------------------------------------
@@ -1938,8 +1973,10 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
   node_test.hz = box.hz;
   node_test.hz_up = box.hz_up;
   const bool lanes = VectorIsaInUse() != VectorIsa::kBaseline;
-  auto may_hold = [&](const SurfelIndex::LaneBoxes& b) {
-    return lanes ? WheelBodyNodeMaskAvx2(b, node_test) : WheelBodyNodeMaskBaseline(b, node_test);
+  auto may_hold = [&](const SurfelIndex::LaneBoxes& b, const SurfelIndex::LaneBounds& pb,
+                      float moved) {
+    return lanes ? WheelBodyNodeMaskAvx2(b, pb, moved, node_test)
+                 : WheelBodyNodeMaskBaseline(b, pb, moved, node_test);
   };
   const SurfelIndex::CellOrder c = index_.cell_order();
   // Only material deeper in the cylinder than the counts' least depth matters; the cylinder's
@@ -1961,25 +1998,9 @@ void ProcessSimulation::CheckWheelBody(const Eigen::Matrix3f& R_CW, const Eigen:
   w.floor = static_cast<float>(0.9 * least_depth - 1e-4);
   const bool avx512 = VectorIsaInUse() == VectorIsa::kAvx512;
   uint32_t picked[64];
-  // A leaf that passes its box's test is tested again by its plane bound: its points' reach
-  // along each axis of C (SurfelIndex::Reach).
-  const float moved = static_cast<float>(index_.moved_mm());
-  auto leaf_may_hold = [&](const SurfelIndex::LeafBound& b) {
-    const Lanes8f zero = {};
-    Lanes8f lo[3], hi[3];
-    for (int i = 0; i < 3; ++i) {
-      const float* row = node_test.r + 3 * i;
-      const float m = row[0] * (b.c[0] - node_test.p[0]) + row[1] * (b.c[1] - node_test.p[1]) +
-                      row[2] * (b.c[2] - node_test.p[2]);
-      const float e = SurfelIndex::Reach(b, row, moved);
-      lo[i] = zero + (m - e);  // the one box in every lane
-      hi[i] = zero + (m + e);
-    }
-    return (WheelBodyMaskInC(lo, hi, node_test) & 1) != 0;
-  };
-  index_.ForEachCellWhereInLanes(may_hold, [&](size_t begin, size_t end,
-                                               const SurfelIndex::LeafBound& bound) {
-    if (!leaf_may_hold(bound)) return;
+  // The node test cuts each child's box by its plane bound (for a leaf, its cell's), so a leaf
+  // that passes has passed both.
+  index_.ForEachCellWhereInLanes(may_hold, [&](size_t begin, size_t end) {
     for (size_t at = begin; at < end; at += 48) {
       const size_t stop = std::min(end, at + 48);  // 48 + 16 lanes of overhang fit `picked`
       const size_t m = avx512 ? WheelBodyAvx512(c, at, stop, w, picked, 0)

@@ -169,7 +169,7 @@ void SurfelIndex::BuildHierarchy(const SurfelState& state) {
       r = std::max(r, t.norm());
       h = std::max(h, std::abs(t.dot(mean)));
     }
-    LeafBound bound{{centre.x(), centre.y(), centre.z()}, {mean.x(), mean.y(), mean.z()}, r, h};
+    PlaneBound bound{{centre.x(), centre.y(), centre.z()}, {mean.x(), mean.y(), mean.z()}, r, h};
     if (!std::isfinite(r) || !std::isfinite(h)) bound.r = bound.h = INFINITY;  // no bound
     hier_cells_.push_back({b, down, up, begin_[slot], end_[slot], bound});
   }
@@ -184,9 +184,7 @@ void SurfelIndex::BuildHierarchy(const SurfelState& state) {
   BuildNode(0, static_cast<uint32_t>(hier_cells_.size()));
   if (wide_.capacity() == 0) {  // (as above)
     wide_.reserve(nodes_.capacity() / 4 + 16);
-    leaf_bounds_.reserve(kLanes * wide_.capacity());
   }
-  leaf_bounds_.clear();
   BuildWide(0);
 }
 
@@ -219,7 +217,6 @@ uint32_t SurfelIndex::BuildWide(uint32_t node) {
   }
   const uint32_t at = static_cast<uint32_t>(wide_.size());
   wide_.emplace_back();
-  leaf_bounds_.resize(size_t{kLanes} * wide_.size());
   for (int j = 0; j < kLanes; ++j) {
     const bool used = j < count;
     const Node& k = nodes_[kids[used ? j : 0]];
@@ -230,7 +227,12 @@ uint32_t SurfelIndex::BuildWide(uint32_t node) {
       w.down[a][j] = used ? k.down[a] : 0.0f;
       w.up[a][j] = used ? k.up[a] : 0.0f;
     }
-    if (used && k.leaf) leaf_bounds_[size_t{kLanes} * at + j] = k.bound;
+    for (int a = 0; a < 3; ++a) {
+      w.bound.c[a][j] = used ? k.bound.c[a] : 0.0f;
+      w.bound.n[a][j] = used ? k.bound.n[a] : 0.0f;
+    }
+    w.bound.r[j] = used ? k.bound.r : 0.0f;
+    w.bound.h[j] = used ? k.bound.h : 0.0f;
     w.first[j] = used && k.leaf ? k.first : 0;
     w.last[j] = used && k.leaf ? k.last : 0;
     w.used |= static_cast<uint32_t>(used) << j;
@@ -243,6 +245,52 @@ uint32_t SurfelIndex::BuildWide(uint32_t node) {
   }
   return at;
 }
+
+namespace {
+
+// The plane bound of two children's points (each within its own bound) in their box: centred
+// on the box, normal to the children's mean normal. A child's points lie within its r of its
+// centre, so within |c_k - c| + r_k of c, and within its reach along n (Reach, exact in double)
+// of its centre, so within |(c_k - c).n| + that of the plane; all lie in the box, within half
+// its diagonal of c, and no point is farther from the plane than from c. In double, rounded up
+// to float.
+SurfelIndex::PlaneBound MergeBounds(const SurfelIndex::PlaneBound& a,
+                                    const SurfelIndex::PlaneBound& b, const SurfelIndex::Box& box) {
+  const Eigen::Vector3d lo = box.lo.cast<double>(), hi = box.hi.cast<double>();
+  const Eigen::Vector3d c = 0.5 * (lo + hi);
+  auto vec = [](const float v[3]) { return Eigen::Vector3d(v[0], v[1], v[2]); };
+  Eigen::Vector3d n = vec(a.n) + vec(b.n);
+  n = n.norm() > 1e-3 ? Eigen::Vector3d(n.normalized()) : vec(a.n).normalized();
+  double r = 0, h = 0;
+  for (const SurfelIndex::PlaneBound* k : {&a, &b}) {
+    const Eigen::Vector3d d = vec(k->c) - c, nk = vec(k->n);
+    const double along = std::min(1.0, std::abs(n.dot(nk)) / nk.norm());
+    const double across = std::sqrt(std::max(0.0, 1.0 - along * along));
+    const double reach = std::min<double>(k->r, along * k->h + across * k->r);
+    r = std::max(r, d.norm() + k->r);
+    h = std::max(h, std::abs(d.dot(n)) + reach);
+  }
+  r = std::min(r, 0.5 * (hi - lo).norm());
+  h = std::min(h, r);
+  SurfelIndex::PlaneBound out;
+  for (int i = 0; i < 3; ++i) {
+    out.c[i] = static_cast<float>(c[i]);
+    out.n[i] = static_cast<float>(n[i]);
+  }
+  // Up by a millionth, and the centre's and the normal's rounding to float (at most 1e-7 of
+  // the coordinates and of r).
+  const double slack = 1e-6 * (r + c.cwiseAbs().maxCoeff());
+  out.r = static_cast<float>(r + slack) * (1 + 1e-6f);
+  out.h = static_cast<float>(h + slack) * (1 + 1e-6f);
+  if (!std::isfinite(out.r) || !std::isfinite(out.h) || !n.allFinite()) {
+    out.r = out.h = INFINITY;  // no bound (as a child without one)
+    out.n[0] = out.n[1] = 0;
+    out.n[2] = 1;
+  }
+  return out;
+}
+
+}  // namespace
 
 // Median splits along the longest axis of the cells' centres: a balanced tree (depth about
 // log2 of the cell count), so a traversal's stack stays short.
@@ -273,12 +321,9 @@ uint32_t SurfelIndex::BuildNode(uint32_t begin, uint32_t end) {
   const Box& b = nodes_[right].box;
   const Node& na = nodes_[left];
   const Node& nb = nodes_[right];
-  nodes_[at] = {{a.lo.cwiseMin(b.lo), a.hi.cwiseMax(b.hi)},
-                na.down.cwiseMax(nb.down),
-                na.up.cwiseMax(nb.up),
-                left,
-                right,
-                false};
+  const Box box{a.lo.cwiseMin(b.lo), a.hi.cwiseMax(b.hi)};
+  nodes_[at] = {box,   na.down.cwiseMax(nb.down),           na.up.cwiseMax(nb.up), left, right,
+                false, MergeBounds(na.bound, nb.bound, box)};
   return at;
 }
 

@@ -120,22 +120,33 @@ class SurfelIndex {
   void ForEachCellWhere(Keep&& keep, F&& f) const;
   // The same, asking keep of eight boxes at once (the children of one node, in lanes):
   // keep(boxes) returns a bit mask, bit j set if boxes.lo[.][j], boxes.hi[.][j] passes. Bits of
-  // lanes that hold no child are ignored. The boxes are grown as above.
+  // lanes that hold no child are ignored. The boxes are grown as above. keep may instead take
+  // (boxes, bounds, moved): the children's plane bounds too (below), and the largest move.
   static constexpr int kLanes = 8;
   struct LaneBoxes {
     float lo[3][kLanes], hi[3][kLanes];  // [axis][lane], W, mm
   };
-  // f may take a third argument, the cell's LeafBound: its displaced points as built lie within
-  // r of c and within h of the plane through c normal to n (their mean normal), W, mm; a point
-  // moved by m since lies within r + m and h + m. (A curved face's cell is nearly flat: the
-  // plane bounds its height in a turned frame far better than its box.)
-  struct LeafBound {
+  // A plane bound, of a cell or of a node's cells: their displaced points as built lie within r
+  // of c and within h of the plane through c normal to n (a unit vector: a cell's mean normal,
+  // a node's its children's mean), W, mm; a point moved by m since lies within r + m and h + m.
+  // (A curved face is nearly flat over a cell, and not far from it over a node of a few cells:
+  // the plane bounds their height in a turned frame far better than their box.) A node's bound
+  // is built from its children's, so it holds whatever they hold.
+  struct PlaneBound {
     float c[3], n[3], r, h;
   };
-  // How far the points of a cell reach from its bound's centre c along the unit direction e,
-  // moved by up to `moved` mm since the build: |e.(p - c)| <= min(r, |e.n| h + |e x n| r), both
-  // grown by the move (and a hair for float rounding).
-  static float Reach(const LeafBound& b, const float e[3], float moved) {
+  // The plane bounds of a node's children, in lanes, as LaneBoxes.
+  struct LaneBounds {
+    float c[3][kLanes], n[3][kLanes], r[kLanes], h[kLanes];
+    PlaneBound Lane(int j) const {
+      return {{c[0][j], c[1][j], c[2][j]}, {n[0][j], n[1][j], n[2][j]}, r[j], h[j]};
+    }
+  };
+  // f may take a third argument, the cell's PlaneBound.
+  // How far the points of a bound reach from its centre c along the unit direction e, moved by
+  // up to `moved` mm since the build: |e.(p - c)| <= min(r, |e.n| h + |e x n| r), both grown by
+  // the move (and a hair for float rounding).
+  static float Reach(const PlaneBound& b, const float e[3], float moved) {
     const float r = b.r + moved + 1e-4f, h = b.h + moved + 1e-4f;
     const float along = std::abs(e[0] * b.n[0] + e[1] * b.n[1] + e[2] * b.n[2]);
     const float across = std::sqrt(std::max(0.0f, 1.0f - along * along));
@@ -226,7 +237,7 @@ class SurfelIndex {
     Eigen::Vector3f down, up;
     uint32_t first = 0, last = 0;
     bool leaf = false;
-    LeafBound bound{};  // of a leaf
+    PlaneBound bound{};
   };
   std::vector<Node> nodes_;  // scratch for the build: the binary tree, then collapsed
   // The hierarchy as traversed: the binary tree collapsed to up to kLanes children a node
@@ -237,15 +248,15 @@ class SurfelIndex {
     float lo[3][kLanes], hi[3][kLanes], down[3][kLanes], up[3][kLanes];
     uint32_t first[kLanes], last[kLanes];
     uint32_t used = 0, leaf = 0;  // bit masks over the lanes
+    LaneBounds bound;
   };
   std::vector<WideNode> wide_;
-  std::vector<LeafBound> leaf_bounds_;  // lane j of wide_[k]: leaf_bounds_[kLanes * k + j]
   // Scratch for the build: the occupied cells' boxes and id ranges, reordered by the splits.
   struct HierCell {
     Box box;
     Eigen::Vector3f down, up;
     uint32_t begin, end;
-    LeafBound bound;
+    PlaneBound bound;
   };
   std::vector<HierCell> hier_cells_;
 };
@@ -284,11 +295,16 @@ void SurfelIndex::ForEachCellWhereInLanes(Keep8&& keep, F&& f) const {
         grown.hi[a][j] = node.hi[a][j] + moved * node.up[a][j] + kRounding;
       }
     }
-    const uint32_t pass = static_cast<uint32_t>(keep(grown)) & node.used;
+    uint32_t pass;
+    if constexpr (std::is_invocable_v<Keep8, const LaneBoxes&, const LaneBounds&, float>) {
+      pass = static_cast<uint32_t>(keep(grown, node.bound, moved)) & node.used;
+    } else {
+      pass = static_cast<uint32_t>(keep(grown)) & node.used;
+    }
     for (uint32_t m = pass & node.leaf; m != 0; m &= m - 1) {
       const int j = __builtin_ctz(m);
-      if constexpr (std::is_invocable_v<F, size_t, size_t, const LeafBound&>) {
-        f(size_t{node.first[j]}, size_t{node.last[j]}, leaf_bounds_[size_t{kLanes} * at + j]);
+      if constexpr (std::is_invocable_v<F, size_t, size_t, const PlaneBound&>) {
+        f(size_t{node.first[j]}, size_t{node.last[j]}, node.bound.Lane(j));
       } else {
         f(size_t{node.first[j]}, size_t{node.last[j]});
       }
