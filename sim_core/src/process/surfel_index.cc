@@ -42,39 +42,71 @@ SurfelIndex::SurfelIndex(const WorkpieceModel& model, const SurfelState& state, 
     std::fill(a->begin() + model.size(), a->end(), 0.0f);
   }
   Build(state);
-  // The column table: 4 slots per occupied column at the first build, so rebuilds (whose
-  // columns barely change) fit without allocating; should one not, queries probe every layer.
-  size_t columns = 0;
-  for (uint64_t key : keys_) columns += key != kEmpty;  // at most this many columns
-  size_t column_slots = 64;
-  while (column_slots < 4 * columns + 64) column_slots *= 2;
-  col_keys_.assign(column_slots, kEmpty);
-  col_z0_.assign(column_slots, 0);
-  col_z1_.assign(column_slots, 0);
-  col_mask_ = column_slots - 1;
-  BuildColumns();
+  // The column grid over the occupied cells' x and y, four cells wider on every side (points
+  // move inward by their allowance at most, a few cells), and room for twice the first build's
+  // layers, so that rebuilds fit without allocating; should one not, queries probe the table.
+  // A part whose grid would pass 4 M columns (8 m square at 2 mm cells) goes without.
+  constexpr int64_t kMargin = 4, kMaxColumns = int64_t{1} << 22;
+  if (model.size() > 0) {
+    const int64_t nx = occupied_hi_[0] - occupied_lo_[0] + 1 + 2 * kMargin;
+    const int64_t ny = occupied_hi_[1] - occupied_lo_[1] + 1 + 2 * kMargin;
+    if (nx * ny <= kMaxColumns) {
+      col_x0_ = occupied_lo_[0] - kMargin;
+      col_y0_ = occupied_lo_[1] - kMargin;
+      col_nx_ = nx;
+      col_ny_ = ny;
+      col_first_.assign(nx * ny, -1);
+      col_z0_.assign(nx * ny, 0);
+      col_z1_.assign(nx * ny, 0);
+      columns_grow_ = true;
+      BuildColumns();
+      columns_grow_ = false;
+      layer_slot_.reserve(2 * layer_slot_.size() + 4096);
+    }
+  }
 }
 
 void SurfelIndex::BuildColumns() {
   columns_ok_ = false;
-  if (col_keys_.empty()) return;
-  std::fill(col_keys_.begin(), col_keys_.end(), kEmpty);
+  if (col_first_.empty()) return;
+  if (occupied_lo_[0] < col_x0_ || occupied_lo_[1] < col_y0_ ||
+      occupied_hi_[0] >= col_x0_ + col_nx_ || occupied_hi_[1] >= col_y0_ + col_ny_) {
+    return;  // the cells left the grid
+  }
+  std::fill(col_first_.begin(), col_first_.end(), -1);
   const uint64_t m = (1u << 21) - 1;
-  size_t used = 0;
-  for (uint64_t key : keys_) {
+  auto column_of = [&](uint64_t key) {
+    const int64_t ix = static_cast<int64_t>(key & m), iy = static_cast<int64_t>((key >> 21) & m);
+    return static_cast<size_t>((iy - col_y0_) * col_nx_ + (ix - col_x0_));
+  };
+  for (uint64_t key : keys_) {  // each column's layers (col_first_ >= 0: seen)
     if (key == kEmpty) continue;
-    const uint64_t column = key & ((m << 21) | m);  // iz = 0
+    const size_t c = column_of(key);
     const int32_t iz = static_cast<int32_t>(key >> 42);
-    uint64_t slot = Mix(column) & col_mask_;
-    while (col_keys_[slot] != kEmpty && col_keys_[slot] != column) slot = (slot + 1) & col_mask_;
-    if (col_keys_[slot] == kEmpty) {
-      if (2 * ++used > col_keys_.size()) return;  // too full to probe fast: not used
-      col_keys_[slot] = column;
-      col_z0_[slot] = col_z1_[slot] = iz;
+    if (col_first_[c] < 0) {
+      col_first_[c] = 0;
+      col_z0_[c] = col_z1_[c] = iz;
     } else {
-      col_z0_[slot] = std::min(col_z0_[slot], iz);
-      col_z1_[slot] = std::max(col_z1_[slot], iz);
+      col_z0_[c] = std::min(col_z0_[c], iz);
+      col_z1_[c] = std::max(col_z1_[c], iz);
     }
+  }
+  size_t layers = 0;
+  for (size_t c = 0; c < col_first_.size(); ++c) {
+    if (col_first_[c] < 0) continue;
+    col_first_[c] = static_cast<int32_t>(layers);
+    layers += static_cast<size_t>(col_z1_[c] - col_z0_[c]) + 1;
+    if (layers > INT32_MAX) return;
+  }
+  // After the first build, within the room reserved for rebuilds only (no allocation).
+  if (!columns_grow_ && layers > layer_slot_.capacity()) return;
+  layer_slot_.assign(layers, -1);
+  for (size_t slot = 0; slot < keys_.size(); ++slot) {
+    if (keys_[slot] == kEmpty) continue;
+    const size_t c = column_of(keys_[slot]);
+    const int32_t iz = static_cast<int32_t>(keys_[slot] >> 42);
+    layer_slot_[static_cast<size_t>(col_first_[c]) + (iz - col_z0_[c])] =
+        static_cast<int32_t>(slot);
   }
   columns_ok_ = true;
 }
@@ -368,41 +400,38 @@ std::span<const SurfelIndex::Range> SurfelIndex::CandidateRanges(const Eigen::Ve
     cached_cy_.clear();
     cached_cz_.clear();
     // Each column's occupied layers first, then the cells in Query's order (z, y, x).
+    // The columns that have layers in the box, in (y, x) order: {ix, iy, z0, z1, first}.
     box_columns_.clear();
     for (int64_t iy = y0; iy <= y1; ++iy) {
       for (int64_t ix = x0; ix <= x1; ++ix) {
-        std::array<int32_t, 2> layers{0, -1};  // none
-        if (!columns_ok_) {
-          layers = {INT32_MIN, INT32_MAX};
-        } else {
-          const uint64_t column = Key(ix, iy, 0);
-          for (uint64_t slot = Mix(column) & col_mask_;; slot = (slot + 1) & col_mask_) {
-            if (col_keys_[slot] == column) {
-              layers = {col_z0_[slot], col_z1_[slot]};
-              break;
-            }
-            if (col_keys_[slot] == kEmpty) break;
-          }
+        if (!columns_ok_) {  // every column, probing the table for every layer (first -1)
+          box_columns_.push_back(
+              {static_cast<int32_t>(ix), static_cast<int32_t>(iy), INT32_MIN, INT32_MAX, -1});
+          continue;
         }
-        box_columns_.push_back(layers);
+        if (ix < col_x0_ || ix >= col_x0_ + col_nx_ || iy < col_y0_ || iy >= col_y0_ + col_ny_) {
+          continue;
+        }
+        const size_t c = static_cast<size_t>((iy - col_y0_) * col_nx_ + (ix - col_x0_));
+        if (col_first_[c] < 0 || col_z1_[c] < z0 || col_z0_[c] > z1) continue;
+        box_columns_.push_back({static_cast<int32_t>(ix), static_cast<int32_t>(iy), col_z0_[c],
+                                col_z1_[c], col_first_[c]});
       }
     }
     for (int64_t iz = z0; iz <= z1; ++iz) {
-      const std::array<int32_t, 2>* column = box_columns_.data();
-      for (int64_t iy = y0; iy <= y1; ++iy) {
-        for (int64_t ix = x0; ix <= x1; ++ix, ++column) {
-          if (iz < (*column)[0] || iz > (*column)[1]) continue;
-          const int64_t slot = Find(Key(ix, iy, iz));
-          if (slot < 0) continue;
-          cached_cells_.emplace_back(begin_[slot], end_[slot]);
-          cached_cx_.push_back(static_cast<float>(origin_.x() + (ix + 0.5) * cell_mm_));
-          cached_cy_.push_back(static_cast<float>(origin_.y() + (iy + 0.5) * cell_mm_));
-          cached_cz_.push_back(static_cast<float>(origin_.z() + (iz + 0.5) * cell_mm_));
-          if (!cached_ranges_.empty() && cached_ranges_.back().second == begin_[slot]) {
-            cached_ranges_.back().second = end_[slot];  // the next cell in memory: one range
-          } else {
-            cached_ranges_.emplace_back(begin_[slot], end_[slot]);
-          }
+      for (const auto& [ix, iy, layer0, layer1, first] : box_columns_) {
+        if (iz < layer0 || iz > layer1) continue;
+        const int64_t slot = first >= 0 ? layer_slot_[static_cast<size_t>(first) + (iz - layer0)]
+                                        : Find(Key(ix, iy, iz));
+        if (slot < 0) continue;
+        cached_cells_.emplace_back(begin_[slot], end_[slot]);
+        cached_cx_.push_back(static_cast<float>(origin_.x() + (ix + 0.5) * cell_mm_));
+        cached_cy_.push_back(static_cast<float>(origin_.y() + (iy + 0.5) * cell_mm_));
+        cached_cz_.push_back(static_cast<float>(origin_.z() + (iz + 0.5) * cell_mm_));
+        if (!cached_ranges_.empty() && cached_ranges_.back().second == begin_[slot]) {
+          cached_ranges_.back().second = end_[slot];  // the next cell in memory: one range
+        } else {
+          cached_ranges_.emplace_back(begin_[slot], end_[slot]);
         }
       }
     }

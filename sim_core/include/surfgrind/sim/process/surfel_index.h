@@ -210,14 +210,18 @@ class SurfelIndex {
   std::vector<float> d_build_;        // each surfel's displacement when the index was built
   SurfelArray<float> p_x_, p_y_, p_z_, n_x_, n_y_, n_z_, d_;  // in cell order (see CellOrder)
   uint64_t mask_ = 0;
-  // The occupied layers [z0, z1] of each occupied column (ix, iy): a query box is much taller
-  // than the surface it meets (it takes in the wheel's rubber), and probing each of its empty
-  // cells would miss the cache. Open addressing on Key(ix, iy, 0); unused if !columns_ok_.
-  std::vector<uint64_t> col_keys_;
-  std::vector<int32_t> col_z0_, col_z1_;
-  uint64_t col_mask_ = 0;
-  bool columns_ok_ = false;
-  std::vector<std::array<int32_t, 2>> box_columns_;  // scratch: the query box's columns
+  // The occupied layers [z0, z1] of each column (ix, iy), and each layer's slot: a query box is
+  // much taller than the surface it meets (it takes in the wheel's rubber), and probing the
+  // table for each of its cells would miss the cache. A dense grid of columns over the
+  // occupied cells' x and y (with a margin for rebuilds: column (ix, iy) at
+  // (iy - col_y0_) col_nx_ + ix - col_x0_); column c's layers are layer_slot_[col_first_[c] +
+  // iz - col_z0_[c]] (the slot, or -1: none), col_first_[c] = -1 if it has none. Unused if
+  // !columns_ok_ (a part too large for the grid, or a rebuild that outgrew it): then queries
+  // probe the table for every cell.
+  int64_t col_x0_ = 0, col_y0_ = 0, col_nx_ = 0, col_ny_ = 0;
+  std::vector<int32_t> col_first_, col_z0_, col_z1_, layer_slot_;
+  bool columns_ok_ = false, columns_grow_ = false;   // (grow: the first build may allocate)
+  std::vector<std::array<int32_t, 5>> box_columns_;  // scratch: the query box's columns
   // The last cell box that ForEachCandidateRange probed ({x0, y0, z0, x1, y1, z1}; x1 < x0 when
   // none since the last build) and the id ranges [begin, end) of its occupied cells, in order.
   std::array<int64_t, 6> cached_box_{0, 0, 0, -1, -1, -1};
