@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cmath>
 #include <numbers>
+#include <optional>
 #include <vector>
 
 #include "sim_core/test_shapes.h"
@@ -71,27 +72,39 @@ std::vector<ContactPoint> Program(double side, size_t count) {
   return points;
 }
 
-// Steps `points` over the workpiece, round and round, one step per iteration.
+// Steps `points` over the workpiece, one step per iteration, as a job does: the program once
+// over the fresh stock, the normals flushed at its end (timed), then again over fresh stock
+// (untimed: a new state and simulation). Grinding the same passes again and again would cut
+// ever deeper below the design, and the figure would grow with the iteration count the library
+// picks (docs/PERFORMANCE.md, "tenth round").
 void StepThePoints(benchmark::State& state, const WorkpieceModel& model,
                    const std::vector<ContactPoint>& points, ContactModel contact) {
-  SurfelState s = MakeSurfelState(model);
-  ProcessSimulation sim(model, s, Wheel(contact), ProcessSpec{});
+  const SurfelState fresh = MakeSurfelState(model);
+  SurfelState s = fresh;
+  std::optional<ProcessSimulation> sim;
+  sim.emplace(model, s, Wheel(contact), ProcessSpec{});
   size_t k = 0;
   double flush_s = 0;
+  int rebuilds = 0;
   for (auto _ : state) {
-    benchmark::DoNotOptimize(sim.Step(points[k % points.size()], static_cast<int>(k)));
+    benchmark::DoNotOptimize(sim->Step(points[k % points.size()], static_cast<int>(k)));
     ++k;
-    // The displaced normals as a job brings them up to date: once at the end of its program.
     if (k % points.size() == 0) {
       auto t0 = std::chrono::steady_clock::now();
-      sim.FlushNormals();
+      sim->FlushNormals();  // as RunProgram does: once at the end of its program
       flush_s += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      state.PauseTiming();
+      rebuilds += sim->index().rebuilds();
+      sim.reset();
+      s = fresh;
+      sim.emplace(model, s, Wheel(contact), ProcessSpec{});
+      state.ResumeTiming();
     }
   }
   state.counters["flush_us_per_step"] = 1e6 * flush_s / static_cast<double>(k);
   state.SetItemsProcessed(static_cast<int64_t>(k));
   state.counters["surfels"] = static_cast<double>(model.size());
-  state.counters["rebuilds"] = sim.index().rebuilds();
+  state.counters["rebuilds"] = rebuilds + sim->index().rebuilds();
 }
 
 // The 4,000-point program over the plate.
