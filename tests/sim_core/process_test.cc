@@ -213,7 +213,7 @@ TEST(SurfelIndex, EveryNodesPlaneBoundHoldsItsCellsPointsInAThinSlabQuery) {
   EXPECT_GT(flat_inner, inner / 2);
 }
 
-TEST(SurfelIndex, EachCellsPointsLieWithinItsLeafBoundAlongAnyDirection) {
+TEST(SurfelIndex, EachCellsPointsLieWithinItsPlaneBoundAlongAnyDirection) {
   // A sphere (cells of a curved face) ground on its cap between rounds: along random unit
   // directions, no displaced point of a cell reaches farther from its bound's centre than
   // Reach says, and on the cells' nearly flat patches Reach is much less than the plain
@@ -782,6 +782,7 @@ template <class Grind>
 void ExpectTheSameDisplacementsUnderEveryCap(const WorkpieceModel& m, const WheelSpec& wheel,
                                              const ProcessSpec& process, Grind grind) {
   std::vector<float> first;
+  double first_volume = 0;
   for (VectorIsa cap : {VectorIsa::kAvx512, VectorIsa::kAvx2, VectorIsa::kBaseline}) {
     const VectorIsa before = LimitVectorIsa(cap);
     SurfelState state = MakeSurfelState(m);
@@ -790,6 +791,7 @@ void ExpectTheSameDisplacementsUnderEveryCap(const WorkpieceModel& m, const Whee
     LimitVectorIsa(before);
     if (first.empty()) {
       first.assign(state.d_mm.begin(), state.d_mm.end());
+      first_volume = sim.removed_volume_mm3();
       continue;
     }
     size_t differ = 0;
@@ -797,7 +799,42 @@ void ExpectTheSameDisplacementsUnderEveryCap(const WorkpieceModel& m, const Whee
       differ += std::bit_cast<uint32_t>(first[i]) != std::bit_cast<uint32_t>(state.d_mm[i]);
     }
     EXPECT_EQ(differ, 0u) << "cap " << static_cast<int>(cap);
+    // The removed volume too: each step's sums take their entries in the same order.
+    EXPECT_EQ(std::bit_cast<uint64_t>(sim.removed_volume_mm3()),
+              std::bit_cast<uint64_t>(first_volume))
+        << "cap " << static_cast<int>(cap);
   }
+}
+
+TEST(Process, TheVectorVersionsGrindACurvedPartWithATurningFrameBitForBit) {
+  // Half a cylinder ground round its axis, the contact frame turning with the normal (as the
+  // curved-part benchmark): the index's cells cut the surfel rows at a slant, so the lowering's
+  // rows are short and out of step (fours and single entries more than eights), and the
+  // scan's windows and gathers and the scatter's window moves see turned rows. Every
+  // displacement and the removed volume must be the same bits under each cap.
+  const auto m = Build(testing::HalfCylinder(80, 40), 0.25, 0.2);
+  WheelSpec wheel;
+  wheel.model = ContactModel::kWinkler;
+  std::vector<PathPoint> path;
+  for (int step = 0; step <= 30; ++step) {
+    const double phi = (-15.0 + step) * std::numbers::pi / 180;
+    const Eigen::Vector3d n(std::cos(phi), std::sin(phi), 0);
+    Eigen::Matrix3d R_WC;
+    R_WC.col(0) = Eigen::Vector3d::UnitZ().cross(n);
+    R_WC.col(1) = Eigen::Vector3d::UnitZ();
+    R_WC.col(2) = n;
+    PathPoint a;
+    a.p_WC = 80.2 * n + Eigen::Vector3d(0, 0, 20);
+    a.q_WC = Eigen::Quaterniond(R_WC);
+    a.force_n = 20;
+    path.push_back(a);
+  }
+  const auto points = Densify(path, {0.25, 0.5});
+  ExpectTheSameDisplacementsUnderEveryCap(
+      *m, wheel, ProcessSpec{}, [&](ProcessSimulation& sim, int cap) {
+        for (size_t k = 0; k < points.size(); ++k) sim.Step(points[k], static_cast<int>(k));
+        EXPECT_GT(sim.removed_volume_mm3(), 1.0) << "cap " << cap;
+      });
 }
 
 TEST(Process, TheVectorVersionsReadTheRemovalGridsEdgesBitForBit) {
