@@ -41,6 +41,21 @@ std::shared_ptr<const WorkpieceModel> Build(const NurbsSurface& s, double h, dou
   return BuildWorkpieceModel(std::span(&p, 1), {h, h / 2}, stock);
 }
 
+// Ten grinding steps: each lowers every surfel whose base point lies above z_mm by
+// per_step(i) mm, and the index follows (NoteMove, Refresh: it rebuilds when moves pass half a
+// cell).
+template <class PerStep>
+void GrindAbove(const WorkpieceModel& m, SurfelState& s, SurfelIndex& index, float z_mm,
+                PerStep per_step) {
+  for (int step = 0; step < 10; ++step) {
+    for (size_t i = 0; i < m.size(); ++i) {
+      if (m.p_WB[i].z() > z_mm) s.d_mm[i] -= per_step(i);
+    }
+    for (size_t i = 0; i < m.size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
+    index.Refresh(s);
+  }
+}
+
 TEST(SurfelIndex, FindsEverySurfelThatABruteForceScanFindsEvenAfterTheyMove) {
   const auto m = Build(testing::Sphere(20), 0.5, 0.3);
   SurfelState s = MakeSurfelState(*m);
@@ -65,13 +80,7 @@ TEST(SurfelIndex, FindsEverySurfelThatABruteForceScanFindsEvenAfterTheyMove) {
       }
     }
     // Grind a cap down by 0.3 mm in steps, as contact points would; the index follows.
-    for (int step = 0; step < 10; ++step) {
-      for (size_t i = 0; i < m->size(); ++i) {
-        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.03f * (round + 1);
-      }
-      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
-      index.Refresh(s);
-    }
+    GrindAbove(*m, s, index, 10, [&](size_t) { return 0.03f * (round + 1); });
   }
   EXPECT_GE(index.rebuilds(), 1);  // 1.8 mm of moves through 2 mm cells: past half a cell
 }
@@ -143,13 +152,8 @@ TEST(SurfelIndex, TheCellHierarchyFindsEverySurfelInABoxAsABruteForceScanDoes) {
       }
     }
     // Grind: the cap by up to 0.3 mm, more toward the pole; the index follows (and rebuilds).
-    for (int step = 0; step < 10; ++step) {
-      for (size_t i = 0; i < m->size(); ++i) {
-        if (m->p_WB[i].z() > 8) s.d_mm[i] -= 0.003f * (round + 1) * (m->p_WB[i].z() - 8);
-      }
-      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
-      index.Refresh(s);
-    }
+    GrindAbove(*m, s, index, 8,
+               [&](size_t i) { return 0.003f * (round + 1) * (m->p_WB[i].z() - 8); });
   }
 }
 
@@ -200,13 +204,8 @@ TEST(SurfelIndex, EveryNodesPlaneBoundHoldsItsCellsPointsInAThinSlabQuery) {
         }
       }
     }
-    for (int step = 0; step < 10; ++step) {
-      for (size_t i = 0; i < m->size(); ++i) {
-        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.01f * (round + 1) * (m->p_WB[i].z() - 10);
-      }
-      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
-      index.Refresh(s);
-    }
+    GrindAbove(*m, s, index, 10,
+               [&](size_t i) { return 0.01f * (round + 1) * (m->p_WB[i].z() - 10); });
   }
   EXPECT_GT(pruned, 1000u);
   EXPECT_GT(inner, 20u);
@@ -248,13 +247,8 @@ TEST(SurfelIndex, EachCellsPointsLieWithinItsPlaneBoundAlongAnyDirection) {
             }
           }
         });
-    for (int step = 0; step < 10; ++step) {
-      for (size_t i = 0; i < m->size(); ++i) {
-        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.01f * (round + 1) * (m->p_WB[i].z() - 10);
-      }
-      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
-      index.Refresh(s);
-    }
+    GrindAbove(*m, s, index, 10,
+               [&](size_t i) { return 0.01f * (round + 1) * (m->p_WB[i].z() - 10); });
   }
   EXPECT_GT(cells, 1000u);
   EXPECT_GT(tight, flat * 9 / 10);
@@ -307,13 +301,7 @@ TEST(SurfelIndex, CandidateRangesCoverABruteForceScanAndCarryTheModelInCellOrder
       }
     }
     // Grind a cap down (past half a cell by the last round): the index rebuilds.
-    for (int step = 0; step < 10; ++step) {
-      for (size_t i = 0; i < m->size(); ++i) {
-        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.03f * (round + 1);
-      }
-      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
-      index.Refresh(s);
-    }
+    GrindAbove(*m, s, index, 10, [&](size_t) { return 0.03f * (round + 1); });
   }
   EXPECT_GE(index.rebuilds(), 1);
 }
@@ -366,13 +354,7 @@ TEST(SurfelIndex, CandidateRangesOfATurnedBoxCoverABruteForceScanAndDropOnlyCell
         }
       }
     }
-    for (int step = 0; step < 10; ++step) {
-      for (size_t i = 0; i < m->size(); ++i) {
-        if (m->p_WB[i].z() > 10) s.d_mm[i] -= 0.03f * (round + 1);
-      }
-      for (size_t i = 0; i < m->size(); ++i) index.NoteMove(static_cast<uint32_t>(i), s.d_mm[i]);
-      index.Refresh(s);
-    }
+    GrindAbove(*m, s, index, 10, [&](size_t) { return 0.03f * (round + 1); });
   }
   EXPECT_GT(inside_total, 10000u);
   EXPECT_GT(fewer, 300u);  // of 600 boxes turned at random
