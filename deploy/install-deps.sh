@@ -21,6 +21,9 @@ packages=(
   # third-party readers used as independent peers by the end-to-end tests
   python3 python3-vtk9 python3-meshio python3-png python3-numpy
   python3-grpcio python3-grpc-tools python3-pymodbus python3-can python3-prometheus-client
+  # pymodbus 3.0 imports serial_asyncio at every import (client and server), but Debian only
+  # recommends it, and recommends are not installed here
+  python3-serial-asyncio
 )
 missing=()
 for p in "${packages[@]}"; do
