@@ -133,8 +133,8 @@ void ScatterNarrowPairs(const float* xs, const float* ys, const float* zs, size_
         const int s = is0 - window.col;  // 0 .. 12
         const __m512i index = _mm512_load_si512(kGroupTables.index[2 * (s & 7) + p]);
         const __mmask16 x_lanes = kGroupTables.x_lanes[s], y_lanes = kGroupTables.y_lanes[s];
-        const __m512 pw = _mm512_maskz_permutexvar_ps(
-            0xFFFF, index, w);  // (maskz: GCC 12 warns of the plain form)
+        // (maskz with every lane: GCC 12 warns of the plain form's undefined source.)
+        const __m512 pw = _mm512_maskz_permutexvar_ps(0xFFFF, index, w);
         const __m512 pz = _mm512_maskz_permutexvar_ps(0xFFFF, index, wz);
         acc.xw = _mm512_mask_add_ps(acc.xw, x_lanes, acc.xw, pw);
         acc.yw = _mm512_mask_add_ps(acc.yw, y_lanes, acc.yw, pw);

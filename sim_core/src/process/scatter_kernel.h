@@ -65,11 +65,6 @@ struct Lanes<8> {
   using F = V8f;
   using I = V8i;
 };
-template <>
-struct Lanes<16> {
-  using F = V16f;
-  using I = V16i;
-};
 
 inline V4f Load4(const float* p) {
   V4f v;
@@ -307,15 +302,17 @@ inline void ScatterTallBlock(const ScatterBlock& b, size_t m, const float* slots
 // point's stencil lies in a window of sixteen columns at the multiple of eight below its first
 // column, in two rows. Points go in blocks; the weights are computed L points at a time with a
 // point per lane (StencilWeights). The adds then go point after point into accumulators held in
-// registers (two rows, weights and weighted heights; with eight lanes each row's window is two
-// vectors, with sixteen one) while consecutive points share a window, which they mostly do (the
-// surfels come in the index's cell order); a change of window stores them and loads the next,
-// as eight-lane halves at the same addresses and sizes whatever L, so the loads are forwarded
-// from the stores (consecutive windows overlap by eight columns, and a sixteen-lane load across
-// half of a sixteen-lane store would not be). Lanes outside the radius add exactly nothing, so
-// each cell sums the same terms in the same order as a scalar loop would, for either L.
+// registers (two rows, weights and weighted heights, each row's window two vectors of eight)
+// while consecutive points share a window, which they mostly do (the surfels come in the index's
+// cell order); a change of window stores them and loads the next, as eight-lane halves, so the
+// loads are forwarded from the stores (consecutive windows overlap by eight columns, and a
+// sixteen-lane load across half of a sixteen-lane store would not be). Lanes outside the radius
+// add exactly nothing, so each cell sums the same terms in the same order as a scalar loop would.
+// The baseline and AVX2 versions run this with eight lanes; the AVX-512 one (scatter_avx512.cc)
+// keeps its window as two column groups of both rows, at the same addresses and in the same
+// order.
 // A window's accumulators in registers (named: an array would live on the stack): the
-// weights of rows j0 and j0 + 1, then the weighted heights, each row as 16 / L vectors.
+// weights of rows j0 and j0 + 1, then the weighted heights, each row as two vectors.
 template <int L>
 struct WindowAcc;
 template <>
@@ -361,44 +358,6 @@ struct WindowAcc<8> {
     zb1 += v;
   }
 };
-template <>
-struct WindowAcc<16> {
-  V16f wa{}, wb{}, za{}, zb{};
-  static void Load16(const float* p, V16f& v) {  // as two eight-lane loads
-    V8f lo, hi;
-    Load8(p, lo);
-    Load8(p + 8, hi);
-    v = __builtin_shufflevector(lo, hi, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-  }
-  static void Store16(float* p, const V16f& v) {  // as two eight-lane stores
-    Store8(p, __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7));
-    Store8(p + 8, __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15));
-  }
-  void Load(const float* w, const float* z, size_t row) {
-    Load16(w, wa);
-    Load16(w + row, wb);
-    Load16(z, za);
-    Load16(z + row, zb);
-  }
-  void Store(float* w, float* z, size_t row) const {
-    Store16(w, wa);
-    Store16(w + row, wb);
-    Store16(z, za);
-    Store16(z + row, zb);
-  }
-  void Add(const float* p) {
-    V16f v;
-    std::memcpy(&v, p, sizeof v);
-    wa += v;
-    std::memcpy(&v, p + kSlot, sizeof v);
-    wb += v;
-    std::memcpy(&v, p + 2 * kSlot, sizeof v);
-    za += v;
-    std::memcpy(&v, p + 3 * kSlot, sizeof v);
-    zb += v;
-  }
-};
-
 // Where the window in the registers sits: its first accumulator (-1: none yet), row and column.
 struct WindowAt {
   int32_t at = -1, row = -1, col = 0;

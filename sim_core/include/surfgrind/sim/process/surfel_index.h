@@ -142,7 +142,8 @@ class SurfelIndex {
       return {{c[0][j], c[1][j], c[2][j]}, {n[0][j], n[1][j], n[2][j]}, r[j], h[j]};
     }
   };
-  // f may take a third argument, the cell's PlaneBound.
+  // (f may take a third argument, the cell's PlaneBound.)
+  //
   // How far the points of a bound reach from its centre c along the unit direction e, moved by
   // up to `moved` mm since the build: |e.(p - c)| <= min(r, |e.n| h + |e x n| r), both grown by
   // the move (and a hair for float rounding).
